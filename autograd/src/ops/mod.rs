@@ -1,0 +1,13 @@
+//! Differentiable ops: inherent methods on [`crate::Graph`], one family per file, each with a
+//! finite-difference gradient check in its tests.
+
+mod activation;
+mod conv;
+mod elementwise;
+mod embedding;
+mod lstm;
+mod matmul;
+mod norm;
+mod reduce;
+mod shape;
+mod softmax;

@@ -1,0 +1,14 @@
+//! `crosta-core`: the tensor type and the CPU kernels every other crate builds on.
+//!
+//! Conventions: constructors from outside data return `Result`; kernels assume shapes were
+//! validated by their caller and panic with a message naming the op and both shapes otherwise.
+//! Every kernel has a naive oracle in its tests.
+
+pub mod error;
+pub mod ops;
+pub mod rng;
+pub mod tensor;
+pub mod threads;
+
+pub use error::{CoreError, Result};
+pub use tensor::{Shape, Tensor, TensorOf, TensorU8, MAX_RANK};

@@ -1,0 +1,11 @@
+//! CPU kernels on [`crate::Tensor`], one family per file.
+
+pub mod activation;
+pub mod conv;
+pub mod elementwise;
+pub mod embedding;
+pub mod lstm;
+pub mod matmul;
+pub mod norm;
+pub mod reduce;
+pub mod softmax;
