@@ -7,8 +7,10 @@
 pub mod error;
 pub mod ops;
 pub mod rng;
+pub mod spec;
 pub mod tensor;
 pub mod threads;
 
 pub use error::{CoreError, Result};
 pub use tensor::{Shape, Tensor, TensorOf, TensorU8, MAX_RANK};
+pub use spec::{CameraSpec, EnvSpec};

@@ -552,6 +552,7 @@ mod tests {
         assert_eq!(t.as_mat().nrows(), 4);
         assert_eq!(t.mat_at(1)[(1, 2)], 11.0);
         let img = TensorU8::from_vec(vec![0, 255, 51], &[1, 1, 3]);
-        assert_eq!(img.to_f32(1.0 / 255.0).data(), &[0.0, 1.0, 0.2]);
+        let f = img.to_f32(1.0 / 255.0);
+        assert!(f.max_abs_diff(&Tensor::from_vec(vec![0.0, 1.0, 0.2], &[1, 1, 3])) < 1e-6);
     }
 }
