@@ -37,6 +37,19 @@ pub enum AutogradError {
     /// Metadata that is missing or malformed.
     #[error("{path}: metadata: {detail}")]
     Metadata { path: String, detail: String },
+    /// The same tensor name given twice to one writer.
+    #[error("{path}: tensor '{name}' given twice")]
+    DuplicateTensor { path: String, name: String },
+    /// A tensor name the format reserves or that cannot be stored.
+    #[error("{path}: invalid tensor name '{name}': {detail}")]
+    InvalidName {
+        path: String,
+        name: String,
+        detail: String,
+    },
+    /// Optimizer state that does not fit the optimizer or the parameters.
+    #[error("{path}: optimizer state: {detail}")]
+    OptimState { path: String, detail: String },
 }
 
 /// Result with [`AutogradError`].

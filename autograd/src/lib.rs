@@ -13,3 +13,5 @@ pub use error::{AutogradError, Result};
 pub use gradcheck::{assert_gradcheck, gradcheck, GradcheckOpts};
 pub use graph::{BackwardOp, Gradients, Graph, Var};
 pub use params::{Param, ParamId, ParamStore};
+pub use io::{save_safetensors, SafeFile, SafeWriter, TensorEntry, OPTIM_PREFIX};
+pub use optim::{clip_grad_norm, load_checkpoint, save_checkpoint, AdamW, Optimizer, Sgd, WarmupCosine};
