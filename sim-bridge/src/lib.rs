@@ -1,1 +1,36 @@
-//! placeholder
+//! `crosta-sim`: the `Env` trait, a vectorized runner, and the embedded pure-Rust planar task
+//! suite (arm, contact, renderer, tasks, experts, perturbations, demonstration collection).
+
+#![warn(missing_docs)]
+
+pub mod bench;
+pub mod collect;
+pub mod contact;
+pub mod env;
+pub mod error;
+pub mod expert;
+pub mod geom;
+pub mod joints;
+pub mod kinematics;
+pub mod perturb;
+pub mod planar;
+pub mod registry;
+pub mod render;
+pub mod rng;
+pub mod tasks;
+pub mod vec_env;
+
+pub use bench::bench_rollout;
+pub use collect::{collect_episode, Episode};
+pub use env::{Env, FailureKind, Frames, Observation, StepInfo, StepResult, WorldView};
+pub use error::{Result, SimError};
+pub use expert::{Expert, PegExpert, RecallExpert};
+pub use geom::{Pose2, Vec2};
+pub use perturb::{PerturbConfig, PerturbTarget, PerturbTrigger, PerturbWindow, Perturber};
+pub use planar::PlanarEnv;
+pub use registry::{list_tasks, make_env, make_expert, make_planar, EnvOptions, TaskInfo};
+pub use tasks::TaskKind;
+pub use vec_env::{BatchObs, BatchPolicy, BatchStep, EpisodeStats, EvalStats, VecEnv};
+
+#[cfg(test)]
+mod suite_tests;
