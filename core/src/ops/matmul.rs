@@ -1,7 +1,8 @@
 //! Matrix products: `matmul` (optionally transposed operands, batched, broadcast of a 2-D right
 //! operand) and `linear` (x · Wᵀ + b with PyTorch's `[out, in]` weight layout).
 
-use crate::threads::par_for;
+use crate::ops::packed::{detected_isa, pack_and_gemm, skinny_gemm, Isa};
+use crate::threads::{in_worker, num_threads, par_for};
 use crate::Tensor;
 use faer::linalg::matmul::matmul as faer_matmul;
 use faer::{Accum, MatMut, MatRef};
@@ -9,10 +10,61 @@ use faer::{Accum, MatMut, MatRef};
 /// Work (in flops) below which a single product runs on one thread.
 const PAR_THRESHOLD: usize = 1 << 22;
 
+/// Rows up to which the unpacked SIMD kernels beat the blocked GEMMs (measured on the
+/// policy shapes; see `crosta bench matmul`).
+pub const SKINNY_ROWS: usize = 32;
+
+/// Which implementation [`gemm_slices_with`] uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    /// Pick by shape and layout (what [`gemm_slices`] does).
+    Auto,
+    /// faer's blocked GEMM.
+    Faer,
+    /// The `gemm` crate (strided operands, no transposition copies).
+    Gemm,
+    /// crosta's unpacked SIMD kernels (`ops::packed`), meant for few rows.
+    Kernel,
+    /// Pack B into panels for this call, then crosta's blocked panel kernel.
+    Packed,
+}
+
+impl Backend {
+    /// The concrete backend `Auto` resolves to for this problem.
+    pub fn resolve(self, m: usize, _k: usize, _n: usize, ta: bool, _tb: bool) -> Backend {
+        match self {
+            Backend::Auto if !ta && m <= SKINNY_ROWS && detected_isa() != Isa::Scalar => {
+                Backend::Kernel
+            }
+            Backend::Auto => Backend::Faer,
+            Backend::Kernel | Backend::Packed if ta => Backend::Faer,
+            b => b,
+        }
+    }
+}
+
 /// `dst = op(a) · op(b)` (or `dst += …` when `accumulate`) on row-major slices, where
 /// `op(a)` is `m×k` (`a` stored `k×m` if `ta`) and `op(b)` is `k×n` (`b` stored `n×k` if `tb`).
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_slices(
+    dst: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    ta: bool,
+    tb: bool,
+    accumulate: bool,
+) {
+    gemm_slices_with(Backend::Auto, dst, a, b, m, k, n, ta, tb, accumulate);
+}
+
+/// [`gemm_slices`] with an explicit [`Backend`] (benches and tests; `Kernel` falls back to
+/// faer when `ta`). Threads only outside rayon workers and above a size threshold.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_slices_with(
+    backend: Backend,
     dst: &mut [f32],
     a: &[f32],
     b: &[f32],
@@ -41,30 +93,80 @@ pub fn gemm_slices(
         "gemm: rhs has {} elements, expected {k}×{n}",
         b.len()
     );
-    let a_ref = if ta {
-        MatRef::from_row_major_slice(a, k, m).transpose()
-    } else {
-        MatRef::from_row_major_slice(a, m, k)
-    };
-    let b_ref = if tb {
-        MatRef::from_row_major_slice(b, n, k).transpose()
-    } else {
-        MatRef::from_row_major_slice(b, k, n)
-    };
-    let dst_mat = MatMut::from_row_major_slice_mut(dst, m, n);
-    let acc = if accumulate {
-        Accum::Add
-    } else {
-        Accum::Replace
-    };
-    faer_matmul(
-        dst_mat,
-        acc,
-        a_ref,
-        b_ref,
-        1.0f32,
-        par_for(2 * m * k * n, PAR_THRESHOLD),
-    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    let flops = 2 * m * k * n;
+    match backend.resolve(m, k, n, ta, tb) {
+        Backend::Kernel => {
+            let isa = detected_isa();
+            let parallel = !in_worker() && num_threads() > 1;
+            skinny_gemm(isa, dst, a, b, m, k, n, tb, accumulate, parallel);
+        }
+        Backend::Packed => {
+            pack_and_gemm(dst, a, b, m, k, n, tb, accumulate);
+        }
+        Backend::Gemm => {
+            // Element (i, p) of op(a) sits at i·rs + p·cs; likewise op(b)'s (p, j).
+            let (a_cs, a_rs) = if ta { (m, 1) } else { (1, k) };
+            let (b_cs, b_rs) = if tb { (k, 1) } else { (1, n) };
+            let par = if flops < PAR_THRESHOLD || in_worker() || num_threads() <= 1 {
+                gemm::Parallelism::None
+            } else {
+                gemm::Parallelism::Rayon(0)
+            };
+            // SAFETY: the slices hold exactly the strided extents asserted above.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    dst.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    accumulate,
+                    a.as_ptr(),
+                    a_cs as isize,
+                    a_rs as isize,
+                    b.as_ptr(),
+                    b_cs as isize,
+                    b_rs as isize,
+                    1.0f32,
+                    1.0f32,
+                    false,
+                    false,
+                    false,
+                    par,
+                );
+            }
+        }
+        _ => {
+            let a_ref = if ta {
+                MatRef::from_row_major_slice(a, k, m).transpose()
+            } else {
+                MatRef::from_row_major_slice(a, m, k)
+            };
+            let b_ref = if tb {
+                MatRef::from_row_major_slice(b, n, k).transpose()
+            } else {
+                MatRef::from_row_major_slice(b, k, n)
+            };
+            let dst_mat = MatMut::from_row_major_slice_mut(dst, m, n);
+            let acc = if accumulate {
+                Accum::Add
+            } else {
+                Accum::Replace
+            };
+            faer_matmul(
+                dst_mat,
+                acc,
+                a_ref,
+                b_ref,
+                1.0f32,
+                par_for(flops, PAR_THRESHOLD),
+            );
+        }
+    }
 }
 
 /// Batched product of the last two axes. `a` is `[..., m, k]` (`[..., k, m]` if `ta`), `b` is
@@ -124,7 +226,7 @@ pub fn matmul(a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Tensor {
     let (sa, sb, so) = (m * k, if b_shared { 0 } else { k * n }, m * n);
     for i in 0..batch {
         let bs = if b_shared {
-            &b.data()[..]
+            b.data()
         } else {
             &b.data()[i * sb..(i + 1) * sb]
         };
@@ -205,4 +307,82 @@ pub fn matmul_naive(a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Tensor {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic pseudo-random tensor in [-1, 1).
+    fn rand(shape: &[usize], seed: u64) -> Tensor {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xDEAD_BEEF;
+        Tensor::from_fn(shape, |_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+    }
+
+    #[test]
+    fn every_backend_matches_naive() {
+        let shapes = [
+            (1, 1, 1),
+            (1, 33, 17),
+            (7, 13, 29),
+            (8, 64, 96),
+            (16, 37, 33),
+            (33, 20, 70),
+            (70, 129, 31),
+            (150, 300, 45),
+        ];
+        let backends = [
+            Backend::Auto,
+            Backend::Faer,
+            Backend::Gemm,
+            Backend::Kernel,
+            Backend::Packed,
+        ];
+        for (t, &(m, k, n)) in shapes.iter().enumerate() {
+            for &(ta, tb) in &[(false, false), (false, true), (true, false), (true, true)] {
+                let a = rand(&(if ta { [k, m] } else { [m, k] }), t as u64);
+                let b = rand(&(if tb { [n, k] } else { [k, n] }), 50 + t as u64);
+                let want = matmul_naive(&a, &b, ta, tb);
+                let c0 = rand(&[m, n], 99);
+                for be in backends {
+                    let mut out = vec![f32::NAN; m * n];
+                    gemm_slices_with(be, &mut out, a.data(), b.data(), m, k, n, ta, tb, false);
+                    let got = Tensor::from_vec(out, &[m, n]);
+                    let tol = 1e-4 * (k as f32).sqrt().max(1.0);
+                    assert!(
+                        got.max_abs_diff(&want) < tol,
+                        "{be:?} {m}x{k}x{n} ta={ta} tb={tb}"
+                    );
+                    let mut out = c0.data().to_vec();
+                    gemm_slices_with(be, &mut out, a.data(), b.data(), m, k, n, ta, tb, true);
+                    let want2 = Tensor::from_fn(&[m, n], |i| want.data()[i] + c0.data()[i]);
+                    let got = Tensor::from_vec(out, &[m, n]);
+                    assert!(got.max_abs_diff(&want2) < tol, "{be:?} acc {m}x{k}x{n}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn batched_matmul_and_linear_match_naive() {
+        let a = rand(&[3, 5, 7], 1);
+        let b = rand(&[3, 7, 4], 2);
+        let got = matmul(&a, &b, false, false);
+        for i in 0..3 {
+            let want = matmul_naive(&a.select(0, i), &b.select(0, i), false, false);
+            assert!(got.select(0, i).max_abs_diff(&want) < 1e-5);
+        }
+        let x = rand(&[2, 9, 40], 3);
+        let w = rand(&[21, 40], 4);
+        let bias = rand(&[21], 5);
+        let y = linear(&x, &w, Some(&bias));
+        let want = matmul_naive(&x.reshaped(&[18, 40]), &w, false, true);
+        let want = Tensor::from_fn(&[18, 21], |i| want.data()[i] + bias.data()[i % 21]);
+        assert!(y.reshaped(&[18, 21]).max_abs_diff(&want) < 1e-4);
+    }
 }

@@ -7,5 +7,6 @@ pub mod embedding;
 pub mod lstm;
 pub mod matmul;
 pub mod norm;
+pub mod packed;
 pub mod reduce;
 pub mod softmax;
