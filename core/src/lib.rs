@@ -4,6 +4,7 @@
 //! validated by their caller and panic with a message naming the op and both shapes otherwise.
 //! Every kernel has a naive oracle in its tests.
 
+pub mod attention;
 pub mod error;
 pub mod ops;
 pub mod rng;

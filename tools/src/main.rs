@@ -1,6 +1,7 @@
 //! The `crosta` command-line program: a subcommand dispatcher (`crosta bench matmul`, …).
 //! One file per command; errors print one line and exit non-zero.
 
+mod bench_attention;
 mod bench_matmul;
 mod cmd_dataset;
 mod pyenv;
@@ -36,12 +37,15 @@ enum Cmd {
 enum BenchCmd {
     /// f32 GEMM on the policy's shapes: crosta (plain, [out,in] weights, packed) vs PyTorch.
     Matmul(bench_matmul::Args),
+    /// STA and cross-attention kernels: step and train modes across history lengths.
+    Attention(bench_attention::AttentionArgs),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.cmd {
         Cmd::Bench { what } => match what {
             BenchCmd::Matmul(args) => bench_matmul::run(args),
+            BenchCmd::Attention(a) => bench_attention::run(&a),
         },
         Cmd::Dataset { what } => cmd_dataset::run(&what),
     }

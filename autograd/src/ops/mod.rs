@@ -2,9 +2,11 @@
 //! finite-difference gradient check in its tests.
 
 mod activation;
+mod attention;
 mod conv;
 mod elementwise;
 mod embedding;
+mod loss;
 mod lstm;
 mod matmul;
 mod norm;

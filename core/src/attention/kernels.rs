@@ -1,0 +1,338 @@
+//! Tight loops over contiguous row-major slices for the tiny per-head matrices of attention
+//! (M = 8, N = 16, d = 64): dot products with chunked accumulators, axpy-style products, softmax.
+
+/// Dot product of two equal-length slices, 16 independent accumulators (vectorizes).
+#[inline(always)]
+pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
+    debug_assert_eq!(a.len(), b.len());
+    let mut acc = [0.0f32; 16];
+    let ca = a.chunks_exact(16);
+    let cb = b.chunks_exact(16);
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for i in 0..16 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    let mut tail = 0.0f32;
+    for (x, y) in ra.iter().zip(rb) {
+        tail += x * y;
+    }
+    let mut s = [0.0f32; 4];
+    for i in 0..4 {
+        s[i] = (acc[i] + acc[i + 4]) + (acc[i + 8] + acc[i + 12]);
+    }
+    (s[0] + s[1]) + (s[2] + s[3]) + tail
+}
+
+/// `y += a · x`.
+#[inline(always)]
+pub(crate) fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+    debug_assert_eq!(y.len(), x.len());
+    for (yi, &xi) in y.iter_mut().zip(x) {
+        *yi += a * xi;
+    }
+}
+
+/// `y += x`.
+#[inline(always)]
+pub(crate) fn add_into(y: &mut [f32], x: &[f32]) {
+    for (yi, &xi) in y.iter_mut().zip(x) {
+        *yi += xi;
+    }
+}
+
+/// `out[m×n] += alpha · a[m×p] · b[n×p]ᵀ` (rows of both operands are contiguous: dot products).
+#[inline(always)]
+pub(crate) fn gemm_nt(
+    out: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    m: usize,
+    n: usize,
+    p: usize,
+    alpha: f32,
+) {
+    for i in 0..m {
+        let ar = &a[i * p..(i + 1) * p];
+        let or = &mut out[i * n..(i + 1) * n];
+        for (j, o) in or.iter_mut().enumerate() {
+            *o += alpha * dot(ar, &b[j * p..(j + 1) * p]);
+        }
+    }
+}
+
+/// `out[m×n] += a[m×p] · b[p×n]` (one output row accumulates p scaled rows of `b`).
+#[inline(always)]
+pub(crate) fn gemm_nn(out: &mut [f32], a: &[f32], b: &[f32], m: usize, p: usize, n: usize) {
+    for i in 0..m {
+        let or = &mut out[i * n..(i + 1) * n];
+        let ar = &a[i * p..(i + 1) * p];
+        for (l, &al) in ar.iter().enumerate() {
+            axpy(or, al, &b[l * n..(l + 1) * n]);
+        }
+    }
+}
+
+/// `out[m×n] += Σ_{j<count} a_j[m×p] · b_j[p×n]` with `pair(j) = (a_j, b_j)`: tiles of 2 rows ×
+/// 32 columns stay in registers across all j and p (the STA lag term Σ_j A_{t−j} E_j is one call).
+#[inline(always)]
+pub(crate) fn gemm_nn_sum<'a>(
+    out: &mut [f32],
+    count: usize,
+    pair: impl Fn(usize) -> (&'a [f32], &'a [f32]),
+    m: usize,
+    p: usize,
+    n: usize,
+) {
+    let nb = n / 32 * 32;
+    let mut i = 0;
+    while i + 2 <= m {
+        for c0 in (0..nb).step_by(32) {
+            let mut acc = [[0.0f32; 32]; 2];
+            for j in 0..count {
+                let (a, b) = pair(j);
+                let (a0, a1) = (&a[i * p..(i + 1) * p], &a[(i + 1) * p..(i + 2) * p]);
+                for l in 0..p {
+                    let br: &[f32; 32] = b[l * n + c0..l * n + c0 + 32].try_into().unwrap();
+                    let (x0, x1) = (a0[l], a1[l]);
+                    for u in 0..32 {
+                        acc[0][u] += x0 * br[u];
+                        acc[1][u] += x1 * br[u];
+                    }
+                }
+            }
+            for r in 0..2 {
+                let o = &mut out[(i + r) * n + c0..(i + r) * n + c0 + 32];
+                for u in 0..32 {
+                    o[u] += acc[r][u];
+                }
+            }
+        }
+        i += 2;
+    }
+    // Leftover rows and columns: plain axpy loops.
+    for j in 0..count {
+        let (a, b) = pair(j);
+        for r in 0..m {
+            let c0 = if r < i { nb } else { 0 };
+            if c0 == n {
+                continue;
+            }
+            for l in 0..p {
+                axpy(
+                    &mut out[r * n + c0..(r + 1) * n],
+                    a[r * p + l],
+                    &b[l * n + c0..(l + 1) * n],
+                );
+            }
+        }
+    }
+}
+
+/// `out[m×n] += a[p×m]ᵀ · b[p×n]`.
+#[inline(always)]
+pub(crate) fn gemm_tn(out: &mut [f32], a: &[f32], b: &[f32], p: usize, m: usize, n: usize) {
+    for l in 0..p {
+        let br = &b[l * n..(l + 1) * n];
+        let ar = &a[l * m..(l + 1) * m];
+        for (i, &ai) in ar.iter().enumerate() {
+            axpy(&mut out[i * n..(i + 1) * n], ai, br);
+        }
+    }
+}
+
+/// Row-wise softmax of `x` `[rows, cols]` in place.
+#[inline(always)]
+pub(crate) fn softmax_rows(x: &mut [f32], cols: usize) {
+    for row in x.chunks_mut(cols) {
+        let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0f32;
+        for v in row.iter_mut() {
+            *v = (*v - mx).exp();
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        for v in row.iter_mut() {
+            *v *= inv;
+        }
+    }
+}
+
+/// Softmax backward in place: `g ← p ∘ (g − rowsum(g ∘ p))` for `p`, `g` `[rows, cols]`.
+#[inline(always)]
+pub(crate) fn softmax_rows_backward(p: &[f32], g: &mut [f32], cols: usize) {
+    for (pr, gr) in p.chunks(cols).zip(g.chunks_mut(cols)) {
+        let r = dot(pr, gr);
+        for (gv, &pv) in gr.iter_mut().zip(pr) {
+            *gv = pv * (*gv - r);
+        }
+    }
+}
+
+/// Runs `f` inside a function compiled with AVX-512F (or AVX2 + FMA) when the CPU has it, so
+/// the inlined loops above vectorize wider than the x86-64 baseline; plain call otherwise.
+#[inline(always)]
+pub(crate) fn simd<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::sync::atomic::{AtomicU8, Ordering};
+        static LEVEL: AtomicU8 = AtomicU8::new(0);
+        let mut lvl = LEVEL.load(Ordering::Relaxed);
+        if lvl == 0 {
+            lvl = if std::is_x86_feature_detected!("avx512f") {
+                3
+            } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+            {
+                2
+            } else {
+                1
+            };
+            LEVEL.store(lvl, Ordering::Relaxed);
+        }
+        // SAFETY: the features were detected on this CPU just above.
+        match lvl {
+            3 => return unsafe { run_avx512(f) },
+            2 => return unsafe { run_avx2(f) },
+            _ => {}
+        }
+    }
+    f()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn run_avx512<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn run_avx2<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
+/// True when the CPU has AVX-512F (checked once).
+#[inline]
+pub(crate) fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::sync::atomic::{AtomicU8, Ordering};
+        static L: AtomicU8 = AtomicU8::new(0);
+        let mut l = L.load(Ordering::Relaxed);
+        if l == 0 {
+            l = if std::is_x86_feature_detected!("avx512f") {
+                2
+            } else {
+                1
+            };
+            L.store(l, Ordering::Relaxed);
+        }
+        l == 2
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// Defines `fn name(args)` twice: a copy compiled with AVX-512F (taken when the CPU has it)
+/// and the baseline copy; the `#[inline(always)]` loops above are inlined into both.
+macro_rules! multiversion {
+    ($(#[$m:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                $(#[$m])*
+                unsafe fn fast($($arg: $ty),*) $body
+                if $crate::attention::kernels::has_avx512() {
+                    // SAFETY: AVX-512F was detected on this CPU.
+                    return unsafe { fast($($arg),*) };
+                }
+            }
+            $body
+        }
+    };
+}
+pub(crate) use multiversion;
+
+/// True when a kernel with `items` independent parts and `work` total flops should use rayon.
+#[inline(always)]
+pub(crate) fn go_parallel(items: usize, work: usize) -> bool {
+    items >= 2
+        && work >= 200_000
+        && !crate::threads::in_worker()
+        && crate::threads::num_threads() > 1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn data(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn small_gemms_match_naive() {
+        for &(m, n, p) in &[
+            (1, 1, 1),
+            (3, 8, 17),
+            (8, 16, 64),
+            (5, 3, 33),
+            (3, 70, 5),
+            (8, 64, 16),
+        ] {
+            let a = data(m * p, 1);
+            let b = data(n * p, 2);
+            let mut o = vec![0.0; m * n];
+            gemm_nt(&mut o, &a, &b, m, n, p, 0.5);
+            for i in 0..m {
+                for j in 0..n {
+                    let r: f32 = (0..p).map(|l| a[i * p + l] * b[j * p + l]).sum::<f32>() * 0.5;
+                    assert!((o[i * n + j] - r).abs() < 1e-4);
+                }
+            }
+            let b2 = data(p * n, 3);
+            let mut o2 = vec![0.0; m * n];
+            gemm_nn(&mut o2, &a, &b2, m, p, n);
+            let b3 = data(p * n, 5);
+            let mut o4 = o2.clone();
+            gemm_nn_sum(
+                &mut o4,
+                2,
+                |j| (&a[..], if j == 0 { &b2[..] } else { &b3[..] }),
+                m,
+                p,
+                n,
+            );
+            for i in 0..m {
+                for j in 0..n {
+                    let r: f32 = (0..p)
+                        .map(|l| a[i * p + l] * (2.0 * b2[l * n + j] + b3[l * n + j]))
+                        .sum();
+                    assert!((o4[i * n + j] - r).abs() < 1e-4);
+                }
+            }
+            let at = data(p * m, 4);
+            let mut o3 = vec![0.0; m * n];
+            gemm_tn(&mut o3, &at, &b2, p, m, n);
+            for i in 0..m {
+                for j in 0..n {
+                    let r: f32 = (0..p).map(|l| a[i * p + l] * b2[l * n + j]).sum();
+                    assert!((o2[i * n + j] - r).abs() < 1e-4);
+                    let r3: f32 = (0..p).map(|l| at[l * m + i] * b2[l * n + j]).sum();
+                    assert!((o3[i * n + j] - r3).abs() < 1e-4);
+                }
+            }
+        }
+    }
+}
