@@ -41,6 +41,86 @@ else
   echo "$WANT" > "$STAMP"
 fi
 
+# --- Vulkan for SAPIEN on CPU -----------------------------------------------------------------
+# SAPIEN creates a Vulkan render system even for state observations, and needs a device with
+# descriptorBindingPartiallyBound + VK_EXT_extended_dynamic_state. Debian 12's lavapipe (Mesa
+# 22.3) lacks the former; bookworm-backports' (Mesa 25.0) has it. So: bookworm's
+# mesa-vulkan-drivers + libvulkan1 through apt (they bring lavapipe's libraries, e.g. libLLVM-15),
+# then, only if that driver is not enough, backports' lavapipe + libdrm extracted into
+# $VENV/vulkan with a private apt state (the system's apt config untouched). crosta's bridge
+# points VK_ICD_FILENAMES at $VENV/vulkan/lvp_icd.json and preloads the libraries listed in
+# $VENV/vulkan/preload.txt; outside crosta do the same (see sim-bridge/python/maniskill_bridge.py).
+VKDIR="$VENV/vulkan"
+VK_WANT="vulkan=state-v1"
+
+have_pkgs() {
+  for p in "$@"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || return 1
+  done
+}
+
+# Creates a StackCube-v1 env on CPU; $1 = vulkan dir to use, or empty for the system driver.
+smoke_test() {
+  CROSTA_VKDIR="$1" "$VENV/bin/python" - <<'PY' >/dev/null 2>&1
+import ctypes, os
+d = os.environ.get("CROSTA_VKDIR")
+if d:
+    os.environ["VK_ICD_FILENAMES"] = os.path.join(d, "lvp_icd.json")
+    for lib in open(os.path.join(d, "preload.txt")).read().split():
+        ctypes.CDLL(os.path.join(d, lib), mode=ctypes.RTLD_GLOBAL)
+import gymnasium as gym, mani_skill.envs
+e = gym.make("StackCube-v1", obs_mode="state_dict", control_mode="pd_joint_delta_pos",
+             sim_backend="physx_cpu", render_backend="cpu")
+e.reset(seed=0); e.step(e.action_space.sample()); e.close()
+PY
+}
+
+if [ -f "$VKDIR/.stamp" ] && [ "$(cat "$VKDIR/.stamp")" = "$VK_WANT" ]; then
+  echo "setup-maniskill: Vulkan for CPU rendering already set up"
+else
+  if ! have_pkgs mesa-vulkan-drivers libvulkan1; then
+    if [ "$(id -u)" != 0 ]; then
+      echo "setup-maniskill: need root to apt-get install mesa-vulkan-drivers libvulkan1 (or install them and rerun)" >&2
+      exit 4
+    fi
+    echo "setup-maniskill: apt-get install mesa-vulkan-drivers libvulkan1"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends mesa-vulkan-drivers libvulkan1 >/dev/null
+  fi
+  rm -rf "$VKDIR"
+  if smoke_test ""; then
+    echo "setup-maniskill: the system's Vulkan driver works for ManiSkill on CPU"
+    mkdir -p "$VKDIR"
+  else
+    . /etc/os-release
+    if [ "${VERSION_CODENAME:-}" != bookworm ]; then
+      echo "setup-maniskill: the system's lavapipe cannot run SAPIEN and no fix is known for ${PRETTY_NAME:-this OS}" >&2
+      exit 5
+    fi
+    echo "setup-maniskill: installing lavapipe from bookworm-backports into $VKDIR"
+    APT="$VKDIR/apt"
+    mkdir -p "$APT/state/lists/partial" "$APT/cache/archives/partial" "$APT/deb" "$APT/root" "$VKDIR/lib"
+    echo "deb [signed-by=/usr/share/keyrings/debian-archive-keyring.gpg] http://deb.debian.org/debian bookworm-backports main" > "$APT/sources.list"
+    OPTS=(-o "Dir::State=$APT/state" -o "Dir::State::status=/var/lib/dpkg/status" -o "Dir::Cache=$APT/cache"
+          -o "Dir::Etc::SourceList=$APT/sources.list" -o "Dir::Etc::SourceParts=/nonexistent" -o "APT::Sandbox::User=root")
+    apt-get "${OPTS[@]}" update -qq
+    (cd "$APT/deb" && apt-get "${OPTS[@]}" download -qq mesa-vulkan-drivers/bookworm-backports libdrm2/bookworm-backports)
+    for deb in "$APT/deb"/*.deb; do dpkg -x "$deb" "$APT/root"; done
+    LVP="$(find "$APT/root" -name libvulkan_lvp.so | head -n1)"
+    DRM="$(find "$APT/root" -name 'libdrm.so.2' | head -n1)"
+    [ -n "$LVP" ] && [ -n "$DRM" ] || { echo "setup-maniskill: backports lavapipe not found in the downloaded packages" >&2; exit 5; }
+    cp -L "$LVP" "$DRM" "$VKDIR/lib/"
+    printf '{"ICD": {"api_version": "1.3.0", "library_path": "%s"}, "file_format_version": "1.0.0"}\n' "$VKDIR/lib/libvulkan_lvp.so" > "$VKDIR/lvp_icd.json"
+    echo "lib/libdrm.so.2" > "$VKDIR/preload.txt"
+    rm -rf "$APT"
+    if ! smoke_test "$VKDIR"; then
+      echo "setup-maniskill: ManiSkill still fails to create StackCube-v1 with $VKDIR; see DESIGN.md §7" >&2
+      exit 5
+    fi
+  fi
+  echo "$VK_WANT" > "$VKDIR/.stamp"
+fi
+
 if [ "$CPU_RENDER" = 1 ]; then
   echo "setup-maniskill: --cpu-render is not implemented yet (see issue: ManiSkill bridge)" >&2
   exit 3

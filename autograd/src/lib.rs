@@ -12,6 +12,8 @@ pub mod params;
 pub use error::{AutogradError, Result};
 pub use gradcheck::{assert_gradcheck, gradcheck, GradcheckOpts};
 pub use graph::{BackwardOp, Gradients, Graph, Var};
-pub use params::{Param, ParamId, ParamStore};
 pub use io::{save_safetensors, SafeFile, SafeWriter, TensorEntry, OPTIM_PREFIX};
-pub use optim::{clip_grad_norm, load_checkpoint, save_checkpoint, AdamW, Optimizer, Sgd, WarmupCosine};
+pub use optim::{
+    clip_grad_norm, load_checkpoint, save_checkpoint, AdamW, Optimizer, Sgd, WarmupCosine,
+};
+pub use params::{Param, ParamId, ParamStore};

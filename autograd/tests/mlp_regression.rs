@@ -25,7 +25,10 @@ fn mlp_loss_falls_100x() {
     let mut layers = Vec::new();
     for (i, w) in dims.windows(2).enumerate() {
         let (wt, bt) = linear_init(&mut rng, w[1], w[0]);
-        layers.push((store.add(format!("layers.{i}.weight"), wt), store.add(format!("layers.{i}.bias"), bt)));
+        layers.push((
+            store.add(format!("layers.{i}.weight"), wt),
+            store.add(format!("layers.{i}.bias"), bt),
+        ));
     }
     let x = uniform_tensor(&mut rng, &[256, 2], -1.0, 1.0);
     let y = target(&x);
@@ -51,5 +54,8 @@ fn mlp_loss_falls_100x() {
     }
     let first = losses[0];
     let last = *losses.last().unwrap();
-    assert!(last.is_finite() && last < first / 100.0, "loss fell from {first} to {last} (want > 100×)");
+    assert!(
+        last.is_finite() && last < first / 100.0,
+        "loss fell from {first} to {last} (want > 100×)"
+    );
 }

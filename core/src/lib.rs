@@ -13,5 +13,5 @@ pub mod tensor;
 pub mod threads;
 
 pub use error::{CoreError, Result};
-pub use tensor::{Shape, Tensor, TensorOf, TensorU8, MAX_RANK};
 pub use spec::{CameraSpec, EnvSpec};
+pub use tensor::{Shape, Tensor, TensorOf, TensorU8, MAX_RANK};

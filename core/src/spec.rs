@@ -48,11 +48,31 @@ impl EnvSpec {
             }
         };
         check("task", self.task.clone(), other.task.clone());
-        check("control_mode", self.control_mode.clone(), other.control_mode.clone());
-        check("proprio_dim", self.proprio_dim.to_string(), other.proprio_dim.to_string());
-        check("extero_dim", self.extero_dim.to_string(), other.extero_dim.to_string());
-        check("action_dim", self.action_dim.to_string(), other.action_dim.to_string());
-        check("cameras", format!("{:?}", self.cameras), format!("{:?}", other.cameras));
+        check(
+            "control_mode",
+            self.control_mode.clone(),
+            other.control_mode.clone(),
+        );
+        check(
+            "proprio_dim",
+            self.proprio_dim.to_string(),
+            other.proprio_dim.to_string(),
+        );
+        check(
+            "extero_dim",
+            self.extero_dim.to_string(),
+            other.extero_dim.to_string(),
+        );
+        check(
+            "action_dim",
+            self.action_dim.to_string(),
+            other.action_dim.to_string(),
+        );
+        check(
+            "cameras",
+            format!("{:?}", self.cameras),
+            format!("{:?}", other.cameras),
+        );
         d
     }
 }

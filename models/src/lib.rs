@@ -1,1 +1,28 @@
-//! placeholder
+//! `crosta-models`: layers, the STA Transformer and baselines, demonstration datasets,
+//! the trainer and checkpoint I/O. Depends on `crosta-core` and `crosta-autograd` only.
+
+pub mod data;
+pub mod error;
+
+pub use error::{ModelError, Result};
+
+pub mod checkpoint;
+pub mod config;
+pub mod encoder;
+mod nn;
+pub mod policy;
+#[cfg(test)]
+mod policy_tests;
+pub mod report;
+mod sa;
+mod temporal;
+mod transformer;
+mod window_buf;
+mod xattn;
+
+pub use checkpoint::{load_policy, save_policy};
+pub use config::{Arch, ModelConfig};
+pub use policy::{build_policy, EpisodeState, Policy, SeqBatch, StepMode, StepObs};
+pub use report::param_report;
+
+pub mod train;

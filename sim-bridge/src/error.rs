@@ -43,6 +43,10 @@ pub enum SimError {
     /// An environment without privileged state was handed to an expert.
     #[error("environment `{0}` exposes no privileged world view for an expert")]
     NoWorldView(String),
+    /// An external simulator failed (ManiSkill through Python: missing venv, a Python
+    /// exception with the last lines of its traceback).
+    #[error("{0}")]
+    External(String),
 }
 
 /// Result with [`SimError`].

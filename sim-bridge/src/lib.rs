@@ -5,15 +5,21 @@
 
 pub mod bench;
 pub mod collect;
+pub mod collect_dataset;
 pub mod contact;
 pub mod env;
 pub mod error;
+pub mod eval;
 pub mod expert;
 pub mod geom;
 pub mod joints;
 pub mod kinematics;
+#[cfg(feature = "maniskill")]
+pub mod maniskill;
+pub mod masking;
 pub mod perturb;
 pub mod planar;
+pub mod policy_runner;
 pub mod registry;
 pub mod render;
 pub mod rng;

@@ -88,6 +88,10 @@ pub fn make_planar(id: &str, opts: &EnvOptions) -> Result<PlanarEnv> {
 
 /// An environment by id.
 pub fn make_env(id: &str, opts: &EnvOptions) -> Result<Box<dyn Env>> {
+    #[cfg(feature = "maniskill")]
+    if let Some(ms) = id.strip_prefix(crate::maniskill::TASK_PREFIX) {
+        return crate::maniskill::make_maniskill(ms, opts);
+    }
     Ok(Box::new(make_planar(id, opts)?))
 }
 

@@ -3,7 +3,13 @@
 
 mod bench_attention;
 mod bench_matmul;
+mod bench_rollout;
+mod cmd_collect;
 mod cmd_dataset;
+mod cmd_demo;
+mod cmd_eval;
+mod cmd_train;
+mod plot;
 mod pyenv;
 
 use clap::{Parser, Subcommand};
@@ -20,11 +26,20 @@ struct Cli {
 /// Top-level commands.
 #[derive(Subcommand)]
 enum Cmd {
+    /// The main job: collect demonstrations on the embedded tasks, train STA and rivals,
+    /// evaluate on held-out seeds, write runs/demo/report.md.
+    Demo(cmd_demo::DemoArgs),
     /// Benchmarks (side by side with PyTorch where available).
     Bench {
         #[command(subcommand)]
         what: BenchCmd,
     },
+    /// Train a policy on a dataset (checkpoints, metrics.jsonl, curves.png).
+    Train(cmd_train::TrainArgs),
+    /// Collect expert demonstrations into a dataset directory.
+    Collect(cmd_collect::Args),
+    /// Evaluate a policy checkpoint by rollouts.
+    Eval(cmd_eval::Args),
     /// Demonstration datasets.
     Dataset {
         #[command(subcommand)]
@@ -39,6 +54,8 @@ enum BenchCmd {
     Matmul(bench_matmul::Args),
     /// STA and cross-attention kernels: step and train modes across history lengths.
     Attention(bench_attention::AttentionArgs),
+    /// Env steps/s with a random and fresh STA policies, policy vs sim time.
+    Rollout(bench_rollout::Args),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -46,8 +63,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Bench { what } => match what {
             BenchCmd::Matmul(args) => bench_matmul::run(args),
             BenchCmd::Attention(a) => bench_attention::run(&a),
+            BenchCmd::Rollout(a) => bench_rollout::run(a),
         },
         Cmd::Dataset { what } => cmd_dataset::run(&what),
+        Cmd::Train(args) => cmd_train::run(&args),
+        Cmd::Demo(args) => cmd_demo::run(&args),
+        Cmd::Collect(a) => cmd_collect::run(a),
+        Cmd::Eval(a) => cmd_eval::run(a),
     }
 }
 

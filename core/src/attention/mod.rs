@@ -18,16 +18,20 @@
 //! - [`window`]: windowed attention over all tokens of W(t) (cross- or self-attention), sequence
 //!   forward/backward with online softmax, and a KV-cache step mode.
 
+pub(crate) mod fast;
 pub(crate) mod kernels;
 pub mod sta;
 pub mod sta_step;
 pub mod window;
 
 pub use sta::{
-    sta_backward, sta_forward, sta_forward_train, sta_naive, sta_naive_general, sta_paper, StaDims,
-    StaGrads, StaSaved,
+    sta_backward, sta_backward_clamped, sta_forward, sta_forward_clamped, sta_forward_train,
+    sta_forward_train_clamped, sta_naive, sta_naive_general, sta_paper, StaDims, StaGrads,
+    StaSaved,
 };
-pub use sta_step::{StaCache, StaStepConfig, StaStrategy};
+pub use sta_step::{
+    default_lag_clamp, lag_rows, StaCache, StaStepConfig, StaStrategy, DEFAULT_LAG_CLAMP,
+};
 pub use window::{
     window_attention_backward, window_attention_forward, window_attention_naive, KvCache,
 };

@@ -361,9 +361,11 @@ fn paper_bh(d: &StaDims, hist: usize, scale: f32, x: &Bh, out: &mut [f32]) {
 
 // Prefix form for one (b,h); fills out `[T,M,dv]`, c `[T,M,ds]`, prob `[T,M,N]` (all zeroed).
 multiversion! {
+#[allow(clippy::too_many_arguments)]
 fn prefix_fwd_bh(
     d: &StaDims,
     hist: usize,
+    rc: usize,
     scale: f32,
     x: &Bh,
     out: &mut [f32],
@@ -395,7 +397,24 @@ fn prefix_fwd_bh(
     // Sliding-window sum of P kept in f64 so add/subtract does not drift.
     let mut psum = vec![0.0f64; mds];
     let mut st = vec![0.0f32; nds];
+    // Lag clamp: lags ≥ rc share E_rc; asum = Σ_{τ=t−hist}^{t−rc} A_τ (sliding, f64).
+    let shared = rc <= hist;
+    let (mut asum, mut af) = (vec![0.0f64; mn], vec![0.0f32; mn]);
     for t in 0..tl {
+        if shared {
+            if t >= rc {
+                let new = t - rc;
+                for (acc, &v) in asum.iter_mut().zip(&a[new * mn..(new + 1) * mn]) {
+                    *acc += v as f64;
+                }
+            }
+            if t > hist {
+                let old = t - hist - 1;
+                for (acc, &v) in asum.iter_mut().zip(&a[old * mn..(old + 1) * mn]) {
+                    *acc -= v as f64;
+                }
+            }
+        }
         for (acc, &v) in psum.iter_mut().zip(&p[t * mds..(t + 1) * mds]) {
             *acc += v as f64;
         }
@@ -409,11 +428,17 @@ fn prefix_fwd_bh(
         for (o, &v) in ct.iter_mut().zip(&psum) {
             *o = v as f32;
         }
-        // Lag term Σ_j A_{t−j} E_j.
+        // Lag term Σ_{j<rc} A_{t−j} E_j (+ asum · E_rc when clamped).
+        if shared && t >= rc {
+            for (o, &v) in af.iter_mut().zip(&asum) {
+                *o = v as f32;
+            }
+            gemm_nn(ct, &af, &x.e[rc * nds..(rc + 1) * nds], m, n, ds);
+        }
         let a_ = &a;
         gemm_nn_sum(
             ct,
-            hist.min(t) + 1,
+            (t + 1).min(rc),
             |j| {
                 (
                     &a_[(t - j) * mn..(t - j + 1) * mn],
@@ -454,6 +479,7 @@ multiversion! {
 fn prefix_bwd_bh(
     d: &StaDims,
     hist: usize,
+    rc: usize,
     scale: f32,
     x: &Bh,
     c: &[f32],
@@ -495,7 +521,24 @@ fn prefix_bwd_bh(
     // dP_τ = Σ_{t=τ}^{min(T−1, τ+k)} dC_t (suffix sliding sum, f64).
     let mut dpsum = vec![0.0f64; mds];
     let (mut dp, mut da) = (vec![0.0f32; mds], vec![0.0f32; mn]);
+    // Clamp: dCsum_τ = Σ_{t=τ+rc}^{min(T−1, τ+hist)} dC_t feeds A_τ through E_rc.
+    let shared = rc <= hist;
+    let (mut dcsum, mut dcs) = (vec![0.0f64; mds], vec![0.0f32; mds]);
     for tau in (0..tl).rev() {
+        if shared {
+            if tau + rc < tl {
+                let new = tau + rc;
+                for (acc, &v) in dcsum.iter_mut().zip(&dc[new * mds..(new + 1) * mds]) {
+                    *acc += v as f64;
+                }
+            }
+            if tau + hist + 1 < tl {
+                let old = tau + hist + 1;
+                for (acc, &v) in dcsum.iter_mut().zip(&dc[old * mds..(old + 1) * mds]) {
+                    *acc -= v as f64;
+                }
+            }
+        }
         for (acc, &v) in dpsum.iter_mut().zip(&dc[tau * mds..(tau + 1) * mds]) {
             *acc += v as f64;
         }
@@ -515,10 +558,18 @@ fn prefix_bwd_bh(
         gemm_nt(&mut da, &dp, s_tau, m, n, ds, 1.0);
         gemm_tn(&mut g.ds[tau * nds..(tau + 1) * nds], a_tau, &dp, m, n, ds);
         // Lag term A_τ E_j feeds C_{τ+j}: dA_τ += dC_{τ+j} E_jᵀ, dE_j += A_τᵀ dC_{τ+j}.
-        for j in 0..=hist.min(tl - 1 - tau) {
+        for j in 0..rc.min(tl - tau) {
             let dct = &dc[(tau + j) * mds..(tau + j + 1) * mds];
             gemm_nt(&mut da, dct, &x.e[j * nds..(j + 1) * nds], m, n, ds, 1.0);
             gemm_tn(&mut de[j * nds..(j + 1) * nds], a_tau, dct, m, n, ds);
+        }
+        if shared && tau + rc < tl {
+            for (o, &v) in dcs.iter_mut().zip(&dcsum) {
+                *o = v as f32;
+            }
+            let er = &x.e[rc * nds..(rc + 1) * nds];
+            gemm_nt(&mut da, &dcs, er, m, n, ds, 1.0);
+            gemm_tn(&mut de[rc * nds..(rc + 1) * nds], a_tau, &dcs, m, n, ds);
         }
         // A_τ = Q_τ K_τᵀ: dQ_τ = dA_τ K_τ, dK_τ = dA_τᵀ Q_τ.
         gemm_nn(
@@ -584,7 +635,29 @@ pub fn sta_forward_train(
     v: &Tensor,
     history: usize,
 ) -> (Tensor, StaSaved) {
-    let d = StaDims::read("sta_forward", q, k, s, e, v, history + 1);
+    sta_forward_train_clamped(q, k, s, e, v, history, None)
+}
+
+/// Individually embedded lags for history `k` and clamp R: min(R, k+1) (None: k+1).
+fn lag_split(history: usize, lag_clamp: Option<usize>) -> usize {
+    lag_clamp.unwrap_or(history + 1).min(history + 1)
+}
+
+/// [`sta_forward_train`] with a lag clamp: lags ≥ R share E_R (E needs
+/// [`crate::attention::lag_rows`] = min(R,k)+1 rows); `None` or R ≥ k is the exact formula.
+/// Oracle: `sta_naive_general(.., Some(k), R, k)`. Same math as `StaCache::with_lag_clamp`.
+pub fn sta_forward_train_clamped(
+    q: &Tensor,
+    k: &Tensor,
+    s: &Tensor,
+    e: &Tensor,
+    v: &Tensor,
+    history: usize,
+    lag_clamp: Option<usize>,
+) -> (Tensor, StaSaved) {
+    let rows = super::sta_step::lag_rows(history, lag_clamp);
+    let rc = lag_split(history, lag_clamp);
+    let d = StaDims::read("sta_forward", q, k, s, e, v, rows);
     let scale = sta_scale(d.dk, d.ds, history);
     let bh = d.b * d.h;
     let mut out = vec![0.0f32; bh * d.t * d.m * d.dv];
@@ -600,6 +673,7 @@ pub fn sta_forward_train(
             prefix_fwd_bh(
                 &d,
                 history,
+                rc,
                 scale,
                 &bh_slices(&d, i, q, k, s, e, v),
                 o,
@@ -639,6 +713,19 @@ pub fn sta_forward(
     sta_forward_train(q, k, s, e, v, history).0
 }
 
+/// [`sta_forward`] with a lag clamp (see [`sta_forward_train_clamped`]).
+pub fn sta_forward_clamped(
+    q: &Tensor,
+    k: &Tensor,
+    s: &Tensor,
+    e: &Tensor,
+    v: &Tensor,
+    history: usize,
+    lag_clamp: Option<usize>,
+) -> Tensor {
+    sta_forward_train_clamped(q, k, s, e, v, history, lag_clamp).0
+}
+
 /// Backward of [`sta_forward_train`]: gradients for q, k, s, e, v given dL/dout `[B,H,T,M,dv]`.
 #[allow(clippy::too_many_arguments)]
 pub fn sta_backward(
@@ -651,7 +738,25 @@ pub fn sta_backward(
     saved: &StaSaved,
     dout: &Tensor,
 ) -> StaGrads {
-    let d = StaDims::read("sta_backward", q, k, s, e, v, history + 1);
+    sta_backward_clamped(q, k, s, e, v, history, None, saved, dout)
+}
+
+/// Backward of [`sta_forward_train_clamped`] (same `lag_clamp`); dE rows past min(R,k) are 0.
+#[allow(clippy::too_many_arguments)]
+pub fn sta_backward_clamped(
+    q: &Tensor,
+    k: &Tensor,
+    s: &Tensor,
+    e: &Tensor,
+    v: &Tensor,
+    history: usize,
+    lag_clamp: Option<usize>,
+    saved: &StaSaved,
+    dout: &Tensor,
+) -> StaGrads {
+    let rows = super::sta_step::lag_rows(history, lag_clamp);
+    let rc = lag_split(history, lag_clamp);
+    let d = StaDims::read("sta_backward", q, k, s, e, v, rows);
     assert_eq!(
         dout.shape(),
         &[d.b, d.h, d.t, d.m, d.dv],
@@ -680,6 +785,7 @@ pub fn sta_backward(
             prefix_bwd_bh(
                 &d,
                 history,
+                rc,
                 scale,
                 &bh_slices(&d, i, q, k, s, e, v),
                 &saved.c[i * cc..(i + 1) * cc],
@@ -807,6 +913,93 @@ mod tests {
                 "case {ci} {:?}: paper {rp:e} prefix {rx:e}",
                 (b, h, t, m, n, dk, ds, k)
             );
+        }
+    }
+
+    /// Clamped prefix form (lags ≥ R share E_R, sliding sum) equals the clamped oracle for
+    /// k ∈ {20, 40} with R = 16 (and small R), T below and above k; E with extra rows is accepted.
+    #[test]
+    fn clamped_prefix_equals_clamped_oracle() {
+        // (b, h, t, m, n, dk, ds, dv, k, r, extra E rows)
+        for (ci, &(b, h, t, m, n, dk, ds, dv, k, r, extra)) in [
+            (2, 1, 30, 3, 4, 5, 3, 2, 20, 16, 0),
+            (1, 2, 45, 2, 3, 3, 4, 3, 40, 16, 5),
+            (2, 1, 12, 3, 2, 4, 3, 2, 20, 16, 0),
+            (1, 1, 9, 2, 3, 2, 2, 2, 5, 2, 0),
+            (1, 1, 6, 2, 3, 2, 2, 2, 4, 0, 1),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let rows = r.min(k) + 1 + extra;
+            let [q, kk, s, e, v] = inputs(b, h, t, m, n, dk, ds, dv, rows, 40 + ci as u64);
+            let oracle = sta_naive_general(&q, &kk, &s, &e, &v, Some(k), r, k);
+            let got = sta_forward_clamped(&q, &kk, &s, &e, &v, k, Some(r));
+            let err = rel_err(&got, &oracle);
+            assert!(err <= 1e-5, "case {ci}: clamped vs oracle {err:e}");
+        }
+        // k ≤ 16: the default clamp is none, the exact formula.
+        assert_eq!(crate::attention::default_lag_clamp(16), None);
+        assert_eq!(crate::attention::default_lag_clamp(17), Some(16));
+        let [q, kk, s, e, v] = inputs(1, 2, 20, 3, 4, 4, 4, 3, 16, 5);
+        let got = sta_forward_clamped(
+            &q,
+            &kk,
+            &s,
+            &e,
+            &v,
+            15,
+            crate::attention::default_lag_clamp(15),
+        );
+        assert!(rel_err(&got, &sta_naive(&q, &kk, &s, &e, &v, 15)) <= 1e-5);
+    }
+
+    /// The clamped backward equals central differences of the clamped f64 oracle.
+    #[test]
+    fn clamped_backward_matches_oracle_finite_differences() {
+        for &(b, h, t, m, n, dk, ds, dv, k, r) in &[
+            (1, 2, 7, 2, 3, 2, 2, 2, 4, 2),
+            (2, 1, 5, 2, 2, 3, 2, 2, 3, 0),
+        ] {
+            let xs = inputs(b, h, t, m, n, dk, ds, dv, r + 1, 17);
+            let w = rand(&[b, h, t, m, dv], 78);
+            let (_, saved) =
+                sta_forward_train_clamped(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], k, Some(r));
+            let g = sta_backward_clamped(
+                &xs[0],
+                &xs[1],
+                &xs[2],
+                &xs[3],
+                &xs[4],
+                k,
+                Some(r),
+                &saved,
+                &w,
+            );
+            let an = [&g.dq, &g.dk, &g.ds, &g.de, &g.dv];
+            let d = StaDims::read("t", &xs[0], &xs[1], &xs[2], &xs[3], &xs[4], r + 1);
+            let mut x64: Vec<Vec<f64>> = xs.iter().map(to64).collect();
+            let w64 = to64(&w);
+            let loss = |x: &[Vec<f64>]| -> f64 {
+                let o = sta_naive_f64(&d, &x[0], &x[1], &x[2], &x[3], &x[4], Some(k), r, k);
+                o.iter().zip(&w64).map(|(a, b)| a * b).sum()
+            };
+            for inp in 0..5 {
+                for j in 0..x64[inp].len() {
+                    let orig = x64[inp][j];
+                    x64[inp][j] = orig + 1e-5;
+                    let lp = loss(&x64);
+                    x64[inp][j] = orig - 1e-5;
+                    let lm = loss(&x64);
+                    x64[inp][j] = orig;
+                    let num = (lp - lm) / 2e-5;
+                    let a = an[inp].data()[j] as f64;
+                    assert!(
+                        (a - num).abs() <= 1e-4 + 1e-3 * num.abs(),
+                        "input {inp} elem {j}: analytic {a} numeric {num} (k {k}, R {r})"
+                    );
+                }
+            }
         }
     }
 

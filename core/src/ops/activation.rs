@@ -16,6 +16,7 @@ pub fn gelu_f64(x: f64) -> f64 {
 }
 
 /// erf in f32 as a clamped odd/even rational polynomial (the XLA/Eigen "fast erf"),
+/// written with plain `*`/`+` (no `mul_add`: without a baked-in FMA target it is a libm call),
 /// absolute error ≲ 2e-7 — vectorizable, ~40× faster than `libm::erf` in f64.
 #[inline(always)]
 pub fn erf_f32(x: f32) -> f32 {
@@ -24,16 +25,16 @@ pub fn erf_f32(x: f32) -> f32 {
         return 1.0f32.copysign(x);
     }
     let x2 = x * x;
-    let mut p = x2.mul_add(-2.726_142_3e-10, 2.770_681_4e-8);
-    p = x2.mul_add(p, -2.101_024e-6);
-    p = x2.mul_add(p, -5.692_506_4e-5);
-    p = x2.mul_add(p, -7.349_906_3e-4);
-    p = x2.mul_add(p, -2.954_600_0e-3);
-    p = x2.mul_add(p, -1.609_603_3e-2);
-    let mut q = x2.mul_add(-1.456_607_2e-5, -2.133_740_6e-4);
-    q = x2.mul_add(q, -1.682_827e-3);
-    q = x2.mul_add(q, -7.373_329_3e-3);
-    q = x2.mul_add(q, -1.426_474e-2);
+    let mut p = x2 * -2.726_142_3e-10 + 2.770_681_4e-8;
+    p = x2 * p + -2.101_024e-6;
+    p = x2 * p + -5.692_506_4e-5;
+    p = x2 * p + -7.349_906_3e-4;
+    p = x2 * p + -2.954_600_0e-3;
+    p = x2 * p + -1.609_603_3e-2;
+    let mut q = x2 * -1.456_607_2e-5 + -2.133_740_6e-4;
+    q = x2 * q + -1.682_827e-3;
+    q = x2 * q + -7.373_329_3e-3;
+    q = x2 * q + -1.426_474e-2;
     x * p / q
 }
 
@@ -49,7 +50,7 @@ pub fn gelu_scalar(x: f32) -> f32 {
 pub fn gelu_grad_scalar(x: f32) -> f32 {
     let cdf = 0.5 * (1.0 + erf_f32(x * std::f32::consts::FRAC_1_SQRT_2));
     // 1/√(2π)
-    let pdf = (-0.5 * x * x).exp() * 0.398_942_3;
+    let pdf = crate::ops::fastmath::exp_f32(-0.5 * x * x) * 0.398_942_3;
     cdf + x * pdf
 }
 

@@ -4,6 +4,7 @@ pub mod activation;
 pub mod conv;
 pub mod elementwise;
 pub mod embedding;
+pub mod fastmath;
 pub mod lstm;
 pub mod matmul;
 pub mod norm;

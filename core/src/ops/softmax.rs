@@ -1,6 +1,7 @@
 //! Numerically stable softmax / log-softmax over the last axis, plus their backward rules as
 //! row kernels (shared with the fused attention kernels).
 
+use crate::ops::fastmath::exp_f32;
 use crate::Tensor;
 
 /// Length of the last axis (1 for a rank-0 tensor).
@@ -13,7 +14,7 @@ pub fn softmax_row(row: &mut [f32]) {
     let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut s = 0.0f32;
     for x in row.iter_mut() {
-        *x = (*x - m).exp();
+        *x = exp_f32(*x - m);
         s += *x;
     }
     let inv = 1.0 / s;
@@ -23,7 +24,7 @@ pub fn softmax_row(row: &mut [f32]) {
 /// In-place log-softmax of one row: x − max − ln Σ exp(x − max).
 pub fn log_softmax_row(row: &mut [f32]) {
     let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let s: f32 = row.iter().map(|&x| (x - m).exp()).sum();
+    let s: f32 = row.iter().map(|&x| exp_f32(x - m)).sum();
     let c = m + s.ln();
     row.iter_mut().for_each(|x| *x -= c);
 }
@@ -40,7 +41,7 @@ pub fn softmax_row_backward(y: &[f32], dy: &[f32], dx: &mut [f32]) {
 pub fn log_softmax_row_backward(y: &[f32], dy: &[f32], dx: &mut [f32]) {
     let s: f32 = dy.iter().sum();
     for ((d, &yv), &g) in dx.iter_mut().zip(y).zip(dy) {
-        *d = g - yv.exp() * s;
+        *d = g - exp_f32(yv) * s;
     }
 }
 

@@ -1,0 +1,364 @@
+//! AVX-512 microkernels for the tiny per-head products of attention step mode (M ≈ 8 rows):
+//! register-tiled 8×32 FMA GEMM over a segmented inner dimension, vectorized exp / softmax.
+//!
+//! The lag term of STA (DESIGN §3, paper eq. 2), Σ_j A_{t−j} E_j, is one
+//! `[M, (k+1)N] × [(k+1)N, ds]` product here: the caller lays the A ring out as `[M][slot][N]`
+//! and passes a contiguous window of the (reversed, doubled) lag embeddings as the B operand.
+//! Every entry point has a scalar fallback used when the CPU lacks AVX-512F.
+
+/// One segment of the inner dimension: `out += a[m×p] (row stride lda) · b[p×n] (row stride ldb)`.
+#[derive(Clone, Copy)]
+pub(crate) struct Seg<'a> {
+    /// Left operand, row-major with stride `lda`.
+    pub a: &'a [f32],
+    /// Row stride of `a`.
+    pub lda: usize,
+    /// Right operand, row-major with stride `ldb`.
+    pub b: &'a [f32],
+    /// Row stride of `b`.
+    pub ldb: usize,
+    /// Inner length of this segment.
+    pub p: usize,
+}
+
+/// `out[i*ldo + c] += Σ_seg Σ_l seg.a[i*lda + l] · seg.b[l*ldb + c]` for i < m, c < n.
+pub(crate) fn gemm_segs(out: &mut [f32], ldo: usize, m: usize, n: usize, segs: &[Seg]) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(out.len() >= (m - 1) * ldo + n, "gemm_segs: out too short");
+    for s in segs {
+        if s.p == 0 {
+            continue;
+        }
+        assert!(
+            s.a.len() >= (m - 1) * s.lda + s.p && s.b.len() >= (s.p - 1) * s.ldb + n,
+            "gemm_segs: operand too short"
+        );
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::kernels::has_avx512() {
+        // SAFETY: AVX-512F detected; all accesses are within the lengths asserted above.
+        unsafe { avx::gemm_segs(out, ldo, m, n, segs) };
+        return;
+    }
+    for s in segs {
+        for i in 0..m {
+            for l in 0..s.p {
+                let x = s.a[i * s.lda + l];
+                let br = &s.b[l * s.ldb..l * s.ldb + n];
+                for (o, &y) in out[i * ldo..i * ldo + n].iter_mut().zip(br) {
+                    *o += x * y;
+                }
+            }
+        }
+    }
+}
+
+/// `out[m×n] += a[m×p] · b[p×n]` (all contiguous).
+#[inline]
+pub(crate) fn gemm(out: &mut [f32], a: &[f32], b: &[f32], m: usize, p: usize, n: usize) {
+    gemm_segs(
+        out,
+        n,
+        m,
+        n,
+        &[Seg {
+            a,
+            lda: p,
+            b,
+            ldb: n,
+            p,
+        }],
+    );
+}
+
+/// `dst[c×r] = src[r×c]ᵀ`.
+#[inline]
+pub(crate) fn transpose(dst: &mut [f32], src: &[f32], r: usize, c: usize) {
+    for i in 0..r {
+        for j in 0..c {
+            dst[j * r + i] = src[i * c + j];
+        }
+    }
+}
+
+/// Row-wise softmax of `scale · x` for `x` `[rows, cols]` with row stride `ld`, in place.
+pub(crate) fn softmax_scaled(x: &mut [f32], rows: usize, cols: usize, ld: usize, scale: f32) {
+    #[cfg(target_arch = "x86_64")]
+    if super::kernels::has_avx512() {
+        assert!(rows == 0 || x.len() >= (rows - 1) * ld + cols);
+        // SAFETY: AVX-512F detected; bounds asserted above.
+        unsafe { avx::softmax_scaled(x, rows, cols, ld, scale) };
+        return;
+    }
+    for r in 0..rows {
+        let row = &mut x[r * ld..r * ld + cols];
+        let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0f32;
+        for v in row.iter_mut() {
+            *v = ((*v - mx) * scale).exp();
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        row.iter_mut().for_each(|v| *v *= inv);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use super::Seg;
+    use std::arch::x86_64::*;
+
+    #[inline(always)]
+    fn mask(w: usize) -> __mmask16 {
+        if w >= 16 {
+            0xFFFF
+        } else {
+            ((1u32 << w) - 1) as __mmask16
+        }
+    }
+
+    /// One MR × (16·NV) output tile at (row0, col0); `mk` masks the valid columns.
+    #[inline(always)]
+    unsafe fn tile<const MR: usize, const NV: usize>(
+        out: *mut f32,
+        ldo: usize,
+        row0: usize,
+        col0: usize,
+        mk: [__mmask16; 2],
+        segs: &[Seg],
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+        for s in segs {
+            let a = s.a.as_ptr().add(row0 * s.lda);
+            let b = s.b.as_ptr().add(col0);
+            let (lda, ldb) = (s.lda, s.ldb);
+            for l in 0..s.p {
+                let br = b.add(l * ldb);
+                let mut bv = [_mm512_setzero_ps(); NV];
+                for v in 0..NV {
+                    bv[v] = _mm512_maskz_loadu_ps(mk[v], br.add(16 * v));
+                }
+                for r in 0..MR {
+                    let av = _mm512_set1_ps(*a.add(r * lda + l));
+                    for v in 0..NV {
+                        acc[r][v] = _mm512_fmadd_ps(av, bv[v], acc[r][v]);
+                    }
+                }
+            }
+        }
+        for r in 0..MR {
+            let o = out.add((row0 + r) * ldo + col0);
+            for v in 0..NV {
+                let p = o.add(16 * v);
+                let cur = _mm512_maskz_loadu_ps(mk[v], p);
+                _mm512_mask_storeu_ps(p, mk[v], _mm512_add_ps(cur, acc[r][v]));
+            }
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn rows<const NV: usize>(
+        out: *mut f32,
+        ldo: usize,
+        m: usize,
+        col0: usize,
+        mk: [__mmask16; 2],
+        segs: &[Seg],
+    ) {
+        let mut r = 0;
+        while r + 8 <= m {
+            tile::<8, NV>(out, ldo, r, col0, mk, segs);
+            r += 8;
+        }
+        match m - r {
+            0 => {}
+            1 => tile::<1, NV>(out, ldo, r, col0, mk, segs),
+            2 => tile::<2, NV>(out, ldo, r, col0, mk, segs),
+            3 => tile::<3, NV>(out, ldo, r, col0, mk, segs),
+            4 => tile::<4, NV>(out, ldo, r, col0, mk, segs),
+            5 => tile::<5, NV>(out, ldo, r, col0, mk, segs),
+            6 => tile::<6, NV>(out, ldo, r, col0, mk, segs),
+            _ => tile::<7, NV>(out, ldo, r, col0, mk, segs),
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn gemm_segs(out: &mut [f32], ldo: usize, m: usize, n: usize, segs: &[Seg]) {
+        let o = out.as_mut_ptr();
+        let mut c = 0;
+        while c < n {
+            let w = (n - c).min(32);
+            if w > 16 {
+                rows::<2>(o, ldo, m, c, [0xFFFF, mask(w - 16)], segs);
+            } else {
+                rows::<1>(o, ldo, m, c, [mask(w), 0], segs);
+            }
+            c += 32;
+        }
+    }
+
+    /// exp(x) for x ≤ ~88 (Cephes expf polynomial, ≈ 1–2 ulp); x < −80 gives exactly 0 so
+    /// softmax never produces denormals (which would slow every later FMA).
+    #[inline(always)]
+    pub(super) unsafe fn exp_ps(x: __m512) -> __m512 {
+        let tiny = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_set1_ps(-80.0));
+        let x = _mm512_max_ps(x, _mm512_set1_ps(-87.0));
+        let x = _mm512_min_ps(x, _mm512_set1_ps(88.0));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)),
+        );
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
+        let mut y = _mm512_set1_ps(1.987_569_1e-4);
+        for c in [
+            1.398_199_9e-3,
+            8.333_452e-3,
+            4.166_579_6e-2,
+            1.666_666_5e-1,
+            5.000_000_1e-1,
+        ] {
+            y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(c));
+        }
+        let r2 = _mm512_mul_ps(r, r);
+        y = _mm512_fmadd_ps(y, r2, _mm512_add_ps(r, _mm512_set1_ps(1.0)));
+        _mm512_maskz_mov_ps(!tiny, _mm512_scalef_ps(y, n))
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn softmax_scaled(
+        x: &mut [f32],
+        rows: usize,
+        cols: usize,
+        ld: usize,
+        scale: f32,
+    ) {
+        let sc = _mm512_set1_ps(scale);
+        for r in 0..rows {
+            let p = x.as_mut_ptr().add(r * ld);
+            let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
+            let mut c = 0;
+            while c < cols {
+                let mk = mask(cols - c);
+                let v = _mm512_mask_loadu_ps(_mm512_set1_ps(f32::NEG_INFINITY), mk, p.add(c));
+                mx = _mm512_max_ps(mx, v);
+                c += 16;
+            }
+            let mxv = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
+            let mut sum = _mm512_setzero_ps();
+            c = 0;
+            while c < cols {
+                let mk = mask(cols - c);
+                let v = _mm512_maskz_loadu_ps(mk, p.add(c));
+                let e = exp_ps(_mm512_mul_ps(_mm512_sub_ps(v, mxv), sc));
+                let e = _mm512_maskz_mov_ps(mk, e);
+                sum = _mm512_add_ps(sum, e);
+                _mm512_mask_storeu_ps(p.add(c), mk, e);
+                c += 16;
+            }
+            let inv = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(sum));
+            c = 0;
+            while c < cols {
+                let mk = mask(cols - c);
+                let v = _mm512_maskz_loadu_ps(mk, p.add(c));
+                _mm512_mask_storeu_ps(p.add(c), mk, _mm512_mul_ps(v, inv));
+                c += 16;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn data(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn gemm_segs_matches_naive() {
+        for &(m, n, p1, p2) in &[
+            (8, 64, 16, 16),
+            (1, 1, 1, 0),
+            (3, 17, 5, 7),
+            (13, 33, 9, 1),
+            (8, 16, 64, 3),
+            (9, 300, 4, 2),
+        ] {
+            let (lda1, ldb1, ldo) = (p1 + 3, n + 5, n + 2);
+            let a1 = data(m * lda1, 1);
+            let b1 = data(p1.max(1) * ldb1, 2);
+            let a2 = data(m * p2.max(1), 3);
+            let b2 = data(p2.max(1) * n, 4);
+            let mut out = data(m * ldo, 5);
+            let mut want = out.clone();
+            for i in 0..m {
+                for c in 0..n {
+                    let mut acc = 0.0f64;
+                    for l in 0..p1 {
+                        acc += (a1[i * lda1 + l] * b1[l * ldb1 + c]) as f64;
+                    }
+                    for l in 0..p2 {
+                        acc += (a2[i * p2 + l] * b2[l * n + c]) as f64;
+                    }
+                    want[i * ldo + c] += acc as f32;
+                }
+            }
+            let segs = [
+                Seg {
+                    a: &a1,
+                    lda: lda1,
+                    b: &b1,
+                    ldb: ldb1,
+                    p: p1,
+                },
+                Seg {
+                    a: &a2,
+                    lda: p2,
+                    b: &b2,
+                    ldb: n,
+                    p: p2,
+                },
+            ];
+            gemm_segs(&mut out, ldo, m, n, &segs);
+            for (x, y) in out.iter().zip(&want) {
+                assert!((x - y).abs() < 1e-4, "{:?}: {x} vs {y}", (m, n, p1, p2));
+            }
+        }
+    }
+
+    #[test]
+    fn softmax_matches_scalar() {
+        for &(rows, cols) in &[(1, 1), (3, 16), (8, 256), (2, 37)] {
+            let ld = cols + 1;
+            let mut x: Vec<f32> = data(rows * ld, 9).iter().map(|v| v * 30.0).collect();
+            let mut want = x.clone();
+            for r in 0..rows {
+                let row = &mut want[r * ld..r * ld + cols];
+                let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let e: Vec<f64> = row
+                    .iter()
+                    .map(|v| (((v - mx) * 0.7) as f64).exp())
+                    .collect();
+                let s: f64 = e.iter().sum();
+                for (o, v) in row.iter_mut().zip(e) {
+                    *o = (v / s) as f32;
+                }
+            }
+            softmax_scaled(&mut x, rows, cols, ld, 0.7);
+            for (a, b) in x.iter().zip(&want) {
+                assert!((a - b).abs() <= 1e-6 + 1e-5 * b.abs(), "{a} vs {b}");
+            }
+        }
+    }
+}

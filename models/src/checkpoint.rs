@@ -1,0 +1,99 @@
+//! Policy checkpoints: one safetensors file with every parameter under its PyTorch
+//! `state_dict` name and metadata `format`, `format_version`, `config` (JSON), `env_spec` (JSON).
+//!
+//! Loading checks everything: format and version, config (unknown arch, invalid sizes), spec,
+//! missing/extra tensors and shapes (naming the tensor and both shapes), corrupt files.
+
+use crate::config::ModelConfig;
+use crate::error::{pstr, ModelError, Result};
+use crate::policy::{build_policy, Policy};
+use crosta_autograd::{SafeFile, SafeWriter};
+use crosta_core::EnvSpec;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Value of the `format` metadata key.
+pub const POLICY_FORMAT: &str = "crosta-policy";
+/// Value of the `format_version` metadata key.
+pub const POLICY_FORMAT_VERSION: &str = "1";
+/// Metadata keys the format reserves (extra metadata may not use them).
+pub const RESERVED_KEYS: [&str; 4] = ["format", "format_version", "config", "env_spec"];
+
+/// Writes `policy` to `path` atomically, with `extra_meta` (e.g. training step) added.
+pub fn save_policy(
+    path: impl AsRef<Path>,
+    policy: &dyn Policy,
+    extra_meta: &BTreeMap<String, String>,
+) -> Result<()> {
+    let path = path.as_ref();
+    if let Some(k) = extra_meta
+        .keys()
+        .find(|k| RESERVED_KEYS.contains(&k.as_str()))
+    {
+        return Err(ModelError::InvalidArgument {
+            name: "extra_meta".into(),
+            detail: format!("key '{k}' is reserved by the checkpoint format"),
+        });
+    }
+    let spec = serde_json::to_string(policy.spec()).expect("EnvSpec serializes");
+    let mut w = SafeWriter::new()
+        .metadata(extra_meta)
+        .meta("format", POLICY_FORMAT)
+        .meta("format_version", POLICY_FORMAT_VERSION)
+        .meta("config", policy.config().to_json())
+        .meta("env_spec", spec);
+    for (_, p) in policy.params().iter() {
+        w = w.f32(p.name.clone(), &p.value);
+    }
+    w.write_atomic(path)?;
+    Ok(())
+}
+
+/// The metadata of a checkpoint (format checked), its config and env spec.
+pub fn read_policy_meta(
+    file: &SafeFile,
+) -> Result<(ModelConfig, EnvSpec, BTreeMap<String, String>)> {
+    let path = pstr(file.path());
+    let meta = file.metadata();
+    let get = |k: &str| {
+        meta.get(k).ok_or_else(|| ModelError::Checkpoint {
+            path: path.clone(),
+            detail: format!("metadata key '{k}' is missing (not a crosta policy checkpoint?)"),
+        })
+    };
+    let fmt = get("format")?;
+    if fmt != POLICY_FORMAT {
+        return Err(ModelError::Checkpoint {
+            path,
+            detail: format!("format is '{fmt}', expected '{POLICY_FORMAT}'"),
+        });
+    }
+    let ver = get("format_version")?;
+    if ver != POLICY_FORMAT_VERSION {
+        return Err(ModelError::Checkpoint {
+            path,
+            detail: format!(
+                "format_version is '{ver}', this build reads '{POLICY_FORMAT_VERSION}'"
+            ),
+        });
+    }
+    let cfg = ModelConfig::from_json(get("config")?, &format!("{path}: metadata 'config'"))?;
+    let spec: EnvSpec =
+        serde_json::from_str(get("env_spec")?).map_err(|e| ModelError::Checkpoint {
+            path: path.clone(),
+            detail: format!("metadata 'env_spec' is not a valid env spec: {e}"),
+        })?;
+    Ok((cfg, spec, meta))
+}
+
+/// Loads a policy saved by [`save_policy`].
+pub fn load_policy(path: impl AsRef<Path>) -> Result<Box<dyn Policy>> {
+    let file = SafeFile::open(path.as_ref())?;
+    let (cfg, spec, _) = read_policy_meta(&file)?;
+    let mut policy = build_policy(&cfg, &spec, 0).map_err(|e| ModelError::Checkpoint {
+        path: pstr(file.path()),
+        detail: format!("cannot build the model it describes: {e}"),
+    })?;
+    policy.params_mut().load_from(&file)?;
+    Ok(policy)
+}

@@ -1,0 +1,184 @@
+//! The shared observation encoder (DESIGN §4): proprio MLP → 1 token, exteroceptive MLP →
+//! `n_extero_tokens` tokens, per camera a stride-2 CNN → 4×4 = 16 tokens; N state tokens per step.
+//!
+//! Token order per step: `[proprio, extero…, camera 0 (16)…, camera 1 (16)…]`, plus a learned
+//! state-token embedding `encoder.state_emb` `[N,d]`, then RMSNorm `encoder.norm`. Temporal
+//! masking: where `extero_present` is false every exteroceptive token (extero + camera) of
+//! that step is replaced by the learned `encoder.mask_token` `[d]`.
+
+use crate::config::ModelConfig;
+use crate::error::{ModelError, Result};
+use crate::nn::{Act, Builder, Ctx, Linear, Mlp, RmsNorm};
+use crosta_autograd::{ParamId, Var};
+use crosta_core::{EnvSpec, Tensor, TensorU8};
+
+/// Grid side of every camera's final feature map (16 tokens per camera).
+pub const CNN_GRID: usize = 4;
+
+/// Number of stride-2 3×3 convs (padding 1, so side → ⌈side/2⌉) taking `h×w` to 4×4.
+pub fn cnn_layers(h: usize, w: usize) -> Option<usize> {
+    let steps = |mut s: usize| {
+        let mut n = 0;
+        while s > CNN_GRID {
+            s = s.div_ceil(2);
+            n += 1;
+        }
+        (s == CNN_GRID).then_some(n)
+    };
+    match (steps(h), steps(w)) {
+        (Some(a), Some(b)) if a == b => Some(a),
+        _ => None,
+    }
+}
+
+/// One camera's CNN: `encoder.cameras.{i}.convs.{j}.{weight,bias}` and `.proj`.
+pub(crate) struct CameraEncoder {
+    convs: Vec<(ParamId, ParamId)>,
+    proj: Linear,
+}
+
+/// The shared encoder.
+pub(crate) struct Encoder {
+    proprio: Mlp,
+    extero: Option<Mlp>,
+    cameras: Vec<CameraEncoder>,
+    norm: RmsNorm,
+    state_emb: ParamId,
+    mask_token: ParamId,
+    n_ext: usize,
+    /// State tokens per step N.
+    pub n_tokens: usize,
+    d: usize,
+}
+
+impl Encoder {
+    /// Registers the encoder's parameters for `spec` (errors name a camera that cannot be
+    /// reduced to a 4×4 grid).
+    pub fn new(b: &mut Builder, cfg: &ModelConfig, spec: &EnvSpec) -> Result<Encoder> {
+        let d = cfg.d_model;
+        let proprio = b.mlp("encoder.proprio", spec.proprio_dim, d, d);
+        let n_ext = if spec.extero_dim > 0 {
+            cfg.n_extero_tokens
+        } else {
+            0
+        };
+        let extero =
+            (spec.extero_dim > 0).then(|| b.mlp("encoder.extero", spec.extero_dim, d, n_ext * d));
+        let mut cameras = Vec::new();
+        for (i, cam) in spec.cameras.iter().enumerate() {
+            let layers = cnn_layers(cam.height, cam.width).ok_or_else(|| ModelError::Config {
+                context: format!("env spec camera '{}'", cam.name),
+                field: "cameras".into(),
+                detail: format!(
+                    "image {}×{} cannot be reduced to a 4×4 grid by stride-2 convs (sides must halve to 4 in the same number of steps, e.g. 64×64)",
+                    cam.height, cam.width
+                ),
+            })?;
+            let c = cfg.cnn_channels;
+            let mut convs = Vec::new();
+            for j in 0..layers {
+                let cin = if j == 0 { 3 } else { c };
+                let (w, bias) = crosta_core::rng::conv_init(&mut b.rng, c, cin, 9);
+                let w = b.store.add(
+                    format!("encoder.cameras.{i}.convs.{j}.weight"),
+                    w.reshape(&[c, cin, 3, 3]),
+                );
+                let bias = b
+                    .store
+                    .add(format!("encoder.cameras.{i}.convs.{j}.bias"), bias);
+                convs.push((w, bias));
+            }
+            let cin = if layers == 0 { 3 } else { c };
+            let proj = b.linear(&format!("encoder.cameras.{i}.proj"), cin, d, true);
+            cameras.push(CameraEncoder { convs, proj });
+        }
+        let n_tokens = 1 + n_ext + CNN_GRID * CNN_GRID * cameras.len();
+        let state_emb = b.embedding("encoder.state_emb", &[n_tokens, d]);
+        let mask_token = b.embedding("encoder.mask_token", &[d]);
+        let norm = b.rms("encoder.norm", d);
+        Ok(Encoder {
+            proprio,
+            extero,
+            cameras,
+            norm,
+            state_emb,
+            mask_token,
+            n_ext,
+            n_tokens,
+            d,
+        })
+    }
+
+    /// State tokens `[B,T,N,d]` from proprio `[B,T,P]`, extero `[B,T,E]`, rgb per camera
+    /// `[B,T,H,W,3]` and `present` `[B·T]` (shapes validated by the caller).
+    pub fn forward(
+        &self,
+        c: Ctx,
+        proprio: &Tensor,
+        extero: Option<&Tensor>,
+        rgb: &[TensorU8],
+        present: &[bool],
+    ) -> Var {
+        let g = c.g;
+        let (b, t) = (proprio.dim(0), proprio.dim(1));
+        let d = self.d;
+        let p = self.proprio.fwd(c, g.constant(proprio.clone()), Act::Gelu);
+        let p = g.reshape(p, &[b, t, 1, d]);
+        let mut ext = Vec::new();
+        if let (Some(mlp), Some(e)) = (&self.extero, extero) {
+            let x = mlp.fwd(c, g.constant(e.clone()), Act::Gelu);
+            ext.push(g.reshape(x, &[b, t, self.n_ext, d]));
+        }
+        for (cam, img) in self.cameras.iter().zip(rgb) {
+            let (h, w) = (img.dim(2), img.dim(3));
+            let x = img.to_f32(1.0 / 255.0).reshape(&[b * t, h, w, 3]);
+            let mut x = g.permute(g.constant(x), &[0, 3, 1, 2]);
+            for &(cw, cb) in &cam.convs {
+                x = g.gelu(g.conv2d(x, c.p(cw), Some(c.p(cb)), (2, 2), (1, 1)));
+            }
+            let ch = g.shape(x)[1];
+            let x = g.permute(x, &[0, 2, 3, 1]);
+            let x = g.reshape(x, &[b, t, CNN_GRID * CNN_GRID, ch]);
+            ext.push(cam.proj.fwd(c, x));
+        }
+        let mut parts = vec![p];
+        if !ext.is_empty() {
+            let e = if ext.len() == 1 {
+                ext[0]
+            } else {
+                g.cat(&ext, 2)
+            };
+            if present.iter().any(|&x| !x) {
+                // Temporal masking: tok·m + mask_token·(1 − m), m ∈ {0,1} per step (exact).
+                let m = Tensor::from_fn(&[b, t, 1, 1], |i| present[i] as u8 as f32);
+                let inv = Tensor::from_fn(&[b, t, 1, 1], |i| (!present[i]) as u8 as f32);
+                let kept = g.mul(e, g.constant(m));
+                let fill = g.mul(g.constant(inv), c.p(self.mask_token));
+                parts.push(g.add(kept, fill));
+            } else {
+                parts.push(e);
+            }
+        }
+        let z = if parts.len() == 1 {
+            parts[0]
+        } else {
+            g.cat(&parts, 2)
+        };
+        let z = g.add(z, c.p(self.state_emb));
+        self.norm.fwd(c, z)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::cnn_layers;
+
+    #[test]
+    fn cnn_layer_counts() {
+        assert_eq!(cnn_layers(64, 64), Some(4));
+        assert_eq!(cnn_layers(4, 4), Some(0));
+        assert_eq!(cnn_layers(60, 60), Some(4)); // 60→30→15→8→4
+        assert_eq!(cnn_layers(64, 32), None);
+        assert_eq!(cnn_layers(3, 3), None);
+    }
+}

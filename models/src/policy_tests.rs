@@ -1,0 +1,615 @@
+//! Tests of every policy architecture: step mode equals sequence mode (window semantics,
+//! ragged per-env resets, temporal masking), one training step, checkpoints, reports.
+
+use crate::checkpoint::{load_policy, save_policy};
+use crate::config::{Arch, ModelConfig};
+use crate::policy::{build_policy, Policy, SeqBatch, StepMode, StepObs};
+use crate::report::{format_param_report, param_report};
+use crosta_autograd::{AdamW, Graph, Optimizer};
+use crosta_core::rng::{normal_tensor, Rng};
+use crosta_core::{CameraSpec, EnvSpec, Tensor, TensorU8};
+use std::collections::BTreeMap;
+
+const TOL: f32 = 1e-4;
+
+fn spec(p: usize, e: usize, a: usize, cams: usize) -> EnvSpec {
+    EnvSpec {
+        task: "test".into(),
+        backend: "embedded".into(),
+        control_mode: "pd_joint_delta_pos".into(),
+        proprio_dim: p,
+        extero_dim: e,
+        cameras: (0..cams)
+            .map(|i| CameraSpec {
+                name: format!("cam{i}"),
+                height: 8,
+                width: 8,
+            })
+            .collect(),
+        action_dim: a,
+        control_hz: 20.0,
+        max_episode_steps: 100,
+    }
+}
+
+fn state_spec() -> EnvSpec {
+    spec(3, 5, 3, 0)
+}
+
+fn tiny(arch: Arch) -> ModelConfig {
+    ModelConfig {
+        arch,
+        d_model: 16,
+        n_layers: 2,
+        n_heads: 2,
+        history: 15,
+        ffn_mult: 2,
+        n_extero_tokens: 2,
+        cnn_channels: 4,
+        rnn_hidden: 16,
+        tcn_kernel: 2,
+        temporal_layers: 4,
+    }
+    .normalized()
+}
+
+/// One env's episode stream of `t` steps.
+struct Stream {
+    proprio: Tensor,
+    extero: Option<Tensor>,
+    rgb: Vec<TensorU8>,
+    present: Vec<bool>,
+}
+
+fn stream(spec: &EnvSpec, t: usize, seed: u64, masked: &[usize]) -> Stream {
+    let mut rng = Rng::new(seed);
+    Stream {
+        proprio: normal_tensor(&mut rng, &[t, spec.proprio_dim], 0.0, 1.0),
+        extero: (spec.extero_dim > 0)
+            .then(|| normal_tensor(&mut rng, &[t, spec.extero_dim], 0.0, 1.0)),
+        rgb: spec
+            .cameras
+            .iter()
+            .map(|c| {
+                TensorU8::from_fn(&[t, c.height, c.width, 3], |_| (rng.next_u64() % 256) as u8)
+            })
+            .collect(),
+        present: (0..t).map(|i| !masked.contains(&i)).collect(),
+    }
+}
+
+/// A B = 1 sequence batch of steps `r` of a stream.
+fn seq_of(s: &Stream, r: std::ops::Range<usize>) -> SeqBatch {
+    let add_b = |t: Tensor| {
+        let mut sh = t.shape().to_vec();
+        sh.insert(0, 1);
+        t.reshape(&sh)
+    };
+    SeqBatch {
+        proprio: add_b(s.proprio.slice(0, r.clone())),
+        extero: s.extero.as_ref().map(|e| add_b(e.slice(0, r.clone()))),
+        rgb: s
+            .rgb
+            .iter()
+            .map(|im| {
+                let x = im.slice(0, r.clone());
+                let mut sh = x.shape().to_vec();
+                sh.insert(0, 1);
+                x.reshape(&sh)
+            })
+            .collect(),
+        extero_present: s.present[r].to_vec(),
+    }
+}
+
+/// Step `t` of each env's stream (`idx[e]` = index into env e's stream) as a StepObs.
+fn obs_of(streams: &[Stream], idx: &[usize], starts: &[bool]) -> StepObs {
+    let cat = |f: &dyn Fn(&Stream, usize) -> Tensor| {
+        let parts: Vec<Tensor> = streams.iter().zip(idx).map(|(s, &i)| f(s, i)).collect();
+        Tensor::stack(&parts.iter().collect::<Vec<_>>(), 0)
+    };
+    StepObs {
+        proprio: cat(&|s, i| s.proprio.select(0, i)),
+        extero: streams[0]
+            .extero
+            .as_ref()
+            .map(|_| cat(&|s, i| s.extero.as_ref().unwrap().select(0, i))),
+        rgb: (0..streams[0].rgb.len())
+            .map(|c| {
+                let parts: Vec<TensorU8> = streams
+                    .iter()
+                    .zip(idx)
+                    .map(|(s, &i)| s.rgb[c].select(0, i))
+                    .collect();
+                TensorU8::stack(&parts.iter().collect::<Vec<_>>(), 0)
+            })
+            .collect(),
+        extero_present: streams
+            .iter()
+            .zip(idx)
+            .map(|(s, &i)| s.present[i])
+            .collect(),
+        episode_start: starts.to_vec(),
+    }
+}
+
+/// Actions `[T,A]` of forward_sequence over steps `r` of a stream.
+fn seq_actions(p: &dyn Policy, s: &Stream, r: std::ops::Range<usize>) -> Tensor {
+    let g = Graph::inference();
+    let y = p.forward_sequence(&g, &seq_of(s, r)).unwrap();
+    let y = g.value(y);
+    y.reshaped(&y.shape()[1..])
+}
+
+fn assert_close(a: &Tensor, b: &Tensor, what: &str) {
+    let d = a.max_abs_diff(b);
+    assert!(d <= TOL, "{what}: max abs diff {d}");
+}
+
+/// One env, 25 steps (> k = 15), masked steps included: step == sequence over the window.
+fn check_single_episode(arch: Arch, spec: &EnvSpec, mode: StepMode) {
+    let p = build_policy(&tiny(arch), spec, 7).unwrap();
+    let s = stream(spec, 25, 11, &[4, 5, 6, 19]);
+    let mut st = p.new_state(1).with_mode(mode);
+    let mut outs = Vec::new();
+    for t in 0..25 {
+        outs.push(
+            p.step(&mut st, &obs_of(std::slice::from_ref(&s), &[t], &[t == 0]))
+                .unwrap(),
+        );
+    }
+    let head = seq_actions(&*p, &s, 0..16);
+    for (t, o) in outs.iter().enumerate().take(16) {
+        assert_close(
+            &o.select(0, 0),
+            &head.select(0, t),
+            &format!("{arch:?} {mode:?} t {t}"),
+        );
+    }
+    match mode {
+        StepMode::Exact => {
+            let full = seq_actions(&*p, &s, 0..25);
+            for end in [20usize, 25] {
+                let w = seq_actions(&*p, &s, end - 16..end);
+                assert_close(
+                    &outs[end - 1].select(0, 0),
+                    &w.select(0, 15),
+                    &format!("{arch:?} slid window ending {end}"),
+                );
+                if matches!(arch, Arch::Tcn | Arch::Lstm) {
+                    // Their sequence mode is windowed per position for T > k+1 too.
+                    let (a, b) = (full.select(0, end - 1), w.select(0, 15));
+                    assert_close(&a, &b, &format!("{arch:?} long sequence, end {end}"));
+                }
+            }
+        }
+        StepMode::Cached => {
+            let full = seq_actions(&*p, &s, 0..25);
+            if arch != Arch::Nohist {
+                // Sliding-window attention over 2 layers reaches past W(t): the modes differ.
+                let w = seq_actions(&*p, &s, 9..25);
+                let d = outs[24].select(0, 0).max_abs_diff(&w.select(0, 15));
+                assert!(
+                    d > 1e-6,
+                    "{arch:?}: cached equals exact after sliding ({d})"
+                );
+            }
+            for (t, o) in outs.iter().enumerate() {
+                assert_close(
+                    &o.select(0, 0),
+                    &full.select(0, t),
+                    &format!("{arch:?} cached t {t}"),
+                );
+            }
+        }
+    }
+}
+
+/// Three envs with ragged episode starts in one batch: each env's step output equals the
+/// sequence forward over its own current window.
+fn check_ragged(arch: Arch, mode: StepMode) {
+    let spec = state_spec();
+    let p = build_policy(&tiny(arch), &spec, 3).unwrap();
+    let streams: Vec<Stream> = (0..3)
+        .map(|e| stream(&spec, 40, 100 + e, &[2, 3]))
+        .collect();
+    // Env e starts a new episode at global steps `starts[e]` (and at 0).
+    let starts: [&[usize]; 3] = [&[0], &[0, 4], &[0, 9, 13]];
+    let mut st = p.new_state(3).with_mode(mode);
+    let mut ep_start = [0usize; 3];
+    for t in 0..22 {
+        let flags: Vec<bool> = (0..3).map(|e| starts[e].contains(&t)).collect();
+        for e in 0..3 {
+            if flags[e] {
+                ep_start[e] = t;
+            }
+        }
+        let y = p.step(&mut st, &obs_of(&streams, &[t; 3], &flags)).unwrap();
+        if [5, 14, 21].contains(&t) {
+            for e in 0..3 {
+                let from = match mode {
+                    StepMode::Exact => ep_start[e].max((t + 1).saturating_sub(16)),
+                    StepMode::Cached => ep_start[e],
+                };
+                let w = seq_actions(&*p, &streams[e], from..t + 1);
+                let last = w.dim(0) - 1;
+                assert_close(
+                    &y.select(0, e),
+                    &w.select(0, last),
+                    &format!("{arch:?} env {e} t {t}"),
+                );
+            }
+        }
+    }
+    assert_eq!(st.steps, vec![22, 18, 9]);
+}
+
+/// The masking flag changes the output (and a masked step differs from an unmasked one).
+fn check_masking_matters(arch: Arch) {
+    let spec = state_spec();
+    let p = build_policy(&tiny(arch), &spec, 5).unwrap();
+    let a = stream(&spec, 6, 9, &[]);
+    let b = stream(&spec, 6, 9, &[5]);
+    let ya = seq_actions(&*p, &a, 0..6);
+    let yb = seq_actions(&*p, &b, 0..6);
+    assert_close(&ya.slice(0, 0..5), &yb.slice(0, 0..5), "unmasked prefix");
+    assert!(
+        ya.select(0, 5).max_abs_diff(&yb.select(0, 5)) > 1e-6,
+        "{arch:?}: mask ignored"
+    );
+}
+
+/// forward_sequence + mse_masked + backward + AdamW: every parameter gets a non-zero
+/// gradient and every parameter changes.
+fn check_train_step(arch: Arch, spec: &EnvSpec) {
+    let mut p = build_policy(&tiny(arch), spec, 1).unwrap();
+    let s1 = stream(spec, 16, 21, &[3, 4, 5]);
+    let s2 = stream(spec, 16, 22, &[9]);
+    let (b1, b2) = (seq_of(&s1, 0..16), seq_of(&s2, 0..16));
+    let cat = |a: &Tensor, b: &Tensor| Tensor::cat(&[a, b], 0);
+    let batch = SeqBatch {
+        proprio: cat(&b1.proprio, &b2.proprio),
+        extero: b1
+            .extero
+            .as_ref()
+            .map(|e| cat(e, b2.extero.as_ref().unwrap())),
+        rgb: b1
+            .rgb
+            .iter()
+            .zip(&b2.rgb)
+            .map(|(x, y)| TensorU8::cat(&[x, y], 0))
+            .collect(),
+        extero_present: [b1.extero_present.clone(), b2.extero_present.clone()].concat(),
+    };
+    let before: Vec<Tensor> = p.params().iter().map(|(_, q)| (*q.value).clone()).collect();
+    let g = Graph::new();
+    let y = p.forward_sequence(&g, &batch).unwrap();
+    assert_eq!(g.shape(y), vec![2, 16, spec.action_dim]);
+    let mut rng = Rng::new(4);
+    let target = g.constant(normal_tensor(&mut rng, &[2, 16, spec.action_dim], 0.0, 1.0));
+    let mask: Vec<f32> = (0..32)
+        .map(|i| if i % 5 == 0 { 0.0 } else { 1.0 })
+        .collect();
+    let loss = g.mse_masked(y, target, &mask);
+    let grads = g.backward(loss);
+    p.params_mut().accumulate(&grads);
+    for (_, q) in p.params().iter() {
+        let gr = q
+            .grad
+            .as_ref()
+            .unwrap_or_else(|| panic!("{arch:?}: no gradient for {}", q.name));
+        let norm: f32 = gr.data().iter().map(|x| x * x).sum();
+        assert!(norm > 0.0, "{arch:?}: zero gradient for {}", q.name);
+    }
+    let mut opt = AdamW::new(1e-3);
+    opt.step(p.params_mut());
+    for ((_, q), b) in p.params().iter().zip(&before) {
+        assert!(
+            q.value.max_abs_diff(b) > 0.0,
+            "{arch:?}: {} unchanged",
+            q.name
+        );
+    }
+}
+
+macro_rules! arch_tests {
+    ($($name:ident: $arch:expr, $cached:expr;)*) => {$(
+        mod $name {
+            use super::*;
+            #[test]
+            fn step_equals_sequence_exact() {
+                check_single_episode($arch, &state_spec(), StepMode::Exact);
+            }
+            #[test]
+            fn step_equals_sequence_cached() {
+                if $cached {
+                    check_single_episode($arch, &state_spec(), StepMode::Cached);
+                }
+            }
+            #[test]
+            fn ragged_resets() {
+                check_ragged($arch, StepMode::Exact);
+                if $cached {
+                    check_ragged($arch, StepMode::Cached);
+                }
+            }
+            #[test]
+            fn masking_matters() {
+                check_masking_matters($arch);
+            }
+            #[test]
+            fn train_step() {
+                check_train_step($arch, &state_spec());
+            }
+        }
+    )*};
+}
+
+arch_tests! {
+    sta: Arch::Sta, true;
+    nohist: Arch::Nohist, true;
+    xattn: Arch::Xattn, true;
+    sa: Arch::Sa, true;
+    tcn: Arch::Tcn, false;
+    lstm: Arch::Lstm, false;
+}
+
+#[test]
+fn camera_spec_sta_and_lstm() {
+    // One 8×8 camera, no extero: CNN path (1 conv to 4×4), masking of camera tokens.
+    let spec = spec(3, 0, 2, 1);
+    check_single_episode(Arch::Sta, &spec, StepMode::Exact);
+    check_single_episode(Arch::Sta, &spec, StepMode::Cached);
+    check_train_step(Arch::Sta, &spec);
+    check_train_step(Arch::Lstm, &spec);
+}
+
+#[test]
+fn sta_attention_maps() {
+    let spec = state_spec();
+    let p = build_policy(&tiny(Arch::Sta), &spec, 2).unwrap();
+    let s = stream(&spec, 20, 5, &[]);
+    for mode in [StepMode::Exact, StepMode::Cached] {
+        let mut st = p.new_state(1).with_mode(mode);
+        st.record_attention = true;
+        for t in 0..20 {
+            p.step(&mut st, &obs_of(std::slice::from_ref(&s), &[t], &[t == 0]))
+                .unwrap();
+        }
+        let maps = p.attention_maps(&st, 0).expect("maps recorded");
+        assert_eq!(maps.len(), 2);
+        assert_eq!(maps[0].shape(), &[2, 16, 3, 3]);
+        if mode == StepMode::Exact {
+            // Windows agree in both modes at layer 0 (same s and E there).
+            let mut sc = p.new_state(1).with_mode(StepMode::Cached);
+            sc.record_attention = true;
+            for t in 0..20 {
+                p.step(&mut sc, &obs_of(std::slice::from_ref(&s), &[t], &[t == 0]))
+                    .unwrap();
+            }
+            let mc = p.attention_maps(&sc, 0).unwrap();
+            assert_close(&maps[0], &mc[0], "layer-0 maps, exact vs cached");
+        }
+    }
+    // Not recorded unless asked.
+    let mut st = p.new_state(1);
+    p.step(&mut st, &obs_of(std::slice::from_ref(&s), &[0], &[true]))
+        .unwrap();
+    assert!(p.attention_maps(&st, 0).is_none());
+}
+
+#[test]
+fn bad_inputs_are_errors() {
+    let spec = state_spec();
+    let p = build_policy(&tiny(Arch::Sta), &spec, 2).unwrap();
+    let s = stream(&spec, 4, 5, &[]);
+    let mut b = seq_of(&s, 0..4);
+    b.extero = None;
+    let e = p
+        .forward_sequence(&Graph::inference(), &b)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("extero"), "{e}");
+    let mut st = p.new_state(2);
+    let o = obs_of(std::slice::from_ref(&s), &[0], &[true]);
+    let e = p.step(&mut st, &o).unwrap_err().to_string();
+    assert!(e.contains("proprio") && e.contains("[2,3]"), "{e}");
+    let mut bad = tiny(Arch::Sta);
+    bad.n_heads = 3;
+    assert!(build_policy(&bad, &spec, 0)
+        .err()
+        .unwrap()
+        .to_string()
+        .contains("n_heads"));
+    let mut cam = crate::policy_tests::spec(3, 0, 2, 1);
+    cam.cameras[0].height = 12;
+    let e = build_policy(&tiny(Arch::Sta), &cam, 0)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("cam0") && e.contains("12"), "{e}");
+}
+
+#[test]
+fn checkpoint_roundtrip_all_archs() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = state_spec();
+    let s = stream(&spec, 5, 8, &[2]);
+    for arch in Arch::ALL {
+        let p = build_policy(&tiny(arch), &spec, 9).unwrap();
+        let path = dir.path().join(format!("{}.safetensors", arch.name()));
+        let mut meta = BTreeMap::new();
+        meta.insert("step".to_string(), "12".to_string());
+        save_policy(&path, &*p, &meta).unwrap();
+        let q = load_policy(&path).unwrap();
+        assert_eq!(q.config(), p.config());
+        assert_eq!(q.spec(), p.spec());
+        let (ya, yb) = (seq_actions(&*p, &s, 0..5), seq_actions(&*q, &s, 0..5));
+        assert_eq!(ya.data(), yb.data(), "{arch:?}");
+    }
+    let names: Vec<String> = build_policy(&tiny(Arch::Sta), &spec, 0)
+        .unwrap()
+        .params()
+        .iter()
+        .map(|(_, p)| p.name.clone())
+        .collect();
+    for n in [
+        "encoder.proprio.0.weight",
+        "encoder.extero.2.bias",
+        "encoder.state_emb",
+        "encoder.mask_token",
+        "input.joint_emb",
+        "blocks.0.self_attn.q.weight",
+        "blocks.1.cross.s.weight",
+        "blocks.0.cross.lag_emb",
+        "blocks.1.ffn.2.weight",
+        "norm.weight",
+        "head.0.weight",
+    ] {
+        assert!(names.iter().any(|x| x == n), "missing {n}");
+    }
+}
+
+#[test]
+fn checkpoint_errors() {
+    use crosta_autograd::SafeWriter;
+    let dir = tempfile::tempdir().unwrap();
+    let spec = state_spec();
+    let p = build_policy(&tiny(Arch::Sta), &spec, 9).unwrap();
+    let good = dir.path().join("good.safetensors");
+    save_policy(&good, &*p, &BTreeMap::new()).unwrap();
+    let file = crosta_autograd::SafeFile::open(&good).unwrap();
+    let meta = file.metadata();
+    let tensors: Vec<(String, Tensor)> = p
+        .params()
+        .iter()
+        .map(|(_, q)| (q.name.clone(), (*q.value).clone()))
+        .collect();
+    // Rewrites the checkpoint with edited metadata / tensors; returns load's error.
+    let write = |name: &str, meta: &BTreeMap<String, String>, ts: &[(String, Tensor)]| {
+        let path = dir.path().join(name);
+        let mut w = SafeWriter::new().metadata(meta);
+        for (n, t) in ts {
+            w = w.f32(n.clone(), t);
+        }
+        w.write_atomic(&path).unwrap();
+        load_policy(&path).err().unwrap().to_string()
+    };
+    let mut m = meta.clone();
+    m.insert(
+        "config".into(),
+        meta["config"].replace("\"sta\"", "\"gpt\""),
+    );
+    let e = write("arch.safetensors", &m, &tensors);
+    assert!(e.contains("gpt"), "{e}");
+    let mut m = meta.clone();
+    m.insert("format_version".into(), "9".into());
+    assert!(write("ver.safetensors", &m, &tensors).contains("format_version"));
+    let mut m = meta.clone();
+    m.remove("format");
+    assert!(write("fmt.safetensors", &m, &tensors).contains("format"));
+    let e = write("missing.safetensors", &meta, &tensors[1..]);
+    assert!(e.contains(&tensors[0].0) && e.contains("missing"), "{e}");
+    let mut extra = tensors.clone();
+    extra.push(("blocks.9.bogus".into(), Tensor::zeros(&[2])));
+    let e = write("extra.safetensors", &meta, &extra);
+    assert!(e.contains("blocks.9.bogus"), "{e}");
+    let mut shp = tensors.clone();
+    let i = shp
+        .iter()
+        .position(|(n, _)| n == "input.joint_emb")
+        .unwrap();
+    shp[i].1 = Tensor::zeros(&[4, 16]);
+    let e = write("shape.safetensors", &meta, &shp);
+    assert!(
+        e.contains("input.joint_emb") && e.contains("[4, 16]") && e.contains("[3, 16]"),
+        "{e}"
+    );
+    let corrupt = dir.path().join("corrupt.safetensors");
+    std::fs::write(&corrupt, b"not a safetensors file at all").unwrap();
+    let e = load_policy(&corrupt).err().unwrap().to_string();
+    assert!(e.contains("corrupt.safetensors"), "{e}");
+    let mut reserved = BTreeMap::new();
+    reserved.insert("config".to_string(), "x".to_string());
+    assert!(save_policy(dir.path().join("r.safetensors"), &*p, &reserved).is_err());
+}
+
+#[test]
+fn param_report_groups() {
+    let spec = state_spec();
+    for arch in Arch::ALL {
+        let p = build_policy(&tiny(arch), &spec, 0).unwrap();
+        let r = param_report(&*p);
+        let (last, total) = r.last().unwrap().clone();
+        assert_eq!(last, "total");
+        assert_eq!(total, p.params().num_elements());
+        assert_eq!(r[..r.len() - 1].iter().map(|x| x.1).sum::<usize>(), total);
+        assert!(r.iter().any(|(m, _)| m == "encoder"));
+        assert!(format_param_report(&*p).contains("total"));
+    }
+}
+
+/// Prints the paper-config counts (P=9, E=30, A=8): `cargo test -p crosta-models
+/// print_paper_param_counts -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn print_paper_param_counts() {
+    let spec = spec(9, 30, 8, 0);
+    for arch in Arch::ALL {
+        let p = build_policy(&ModelConfig::paper(arch), &spec, 0).unwrap();
+        print!("{}", format_param_report(&*p));
+    }
+}
+
+/// Prints rough timings at the paper config (P=9, E=30, A=8; batch 16 × 16 steps; step batch
+/// 1): `cargo test -p crosta-models paper_config_timings -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn paper_config_timings() {
+    let spec = spec(9, 30, 8, 0);
+    for arch in Arch::ALL {
+        let p = build_policy(&ModelConfig::paper(arch), &spec, 0).unwrap();
+        let streams: Vec<Stream> = (0..16).map(|e| stream(&spec, 16, e, &[3])).collect();
+        let parts: Vec<SeqBatch> = streams.iter().map(|s| seq_of(s, 0..16)).collect();
+        let batch = SeqBatch {
+            proprio: Tensor::cat(&parts.iter().map(|b| &b.proprio).collect::<Vec<_>>(), 0),
+            extero: Some(Tensor::cat(
+                &parts
+                    .iter()
+                    .map(|b| b.extero.as_ref().unwrap())
+                    .collect::<Vec<_>>(),
+                0,
+            )),
+            rgb: vec![],
+            extero_present: parts
+                .iter()
+                .flat_map(|b| b.extero_present.clone())
+                .collect(),
+        };
+        let t0 = std::time::Instant::now();
+        let g = Graph::new();
+        let y = p.forward_sequence(&g, &batch).unwrap();
+        let loss = g.mse(y, g.constant(Tensor::zeros(&[16, 16, 8])));
+        let _ = g.backward(loss);
+        let train = t0.elapsed();
+        let mut times = Vec::new();
+        for mode in [StepMode::Exact, StepMode::Cached] {
+            let mut st = p.new_state(1).with_mode(mode);
+            for t in 0..15 {
+                p.step(&mut st, &obs_of(&streams[..1], &[t], &[t == 0]))
+                    .unwrap();
+            }
+            let t0 = std::time::Instant::now();
+            p.step(&mut st, &obs_of(&streams[..1], &[15], &[false]))
+                .unwrap();
+            times.push(t0.elapsed());
+        }
+        println!(
+            "{:<6} fwd+bwd {:>8.1} ms   step exact {:>7.1} ms   step cached {:>7.1} ms",
+            arch.name(),
+            train.as_secs_f64() * 1e3,
+            times[0].as_secs_f64() * 1e3,
+            times[1].as_secs_f64() * 1e3
+        );
+    }
+}

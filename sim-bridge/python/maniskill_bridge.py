@@ -1,0 +1,168 @@
+"""crosta's ManiSkill 3 bridge, embedded into crosta-sim (include_str!) and run in-process.
+
+`activate_venv` makes the venv's packages (and the private Vulkan driver) visible to whatever
+libpython the binary loaded; `Bridge` wraps one env and flattens its `state_dict` observations
+and Dict actions in sorted key order (see sim-bridge/src/maniskill/mod.rs for the layout).
+"""
+
+import ctypes
+import os
+import site
+import sys
+
+
+def activate_venv(site_packages, vulkan_dir):
+    """Put `site_packages` first on sys.path (dropping other site dirs) and, when the venv
+    has a private lavapipe (tools/setup-maniskill.sh), point the Vulkan loader at it."""
+    kept = [p for p in sys.path if "site-packages" not in p and "dist-packages" not in p]
+    sys.path[:] = kept
+    site.addsitedir(site_packages)
+    added = [p for p in sys.path if p not in kept]
+    sys.path[:] = added + kept
+    if vulkan_dir:
+        icd = os.path.join(vulkan_dir, "lvp_icd.json")
+        if os.path.isfile(icd) and not os.environ.get("VK_ICD_FILENAMES"):
+            os.environ["VK_ICD_FILENAMES"] = icd
+            preload = os.path.join(vulkan_dir, "preload.txt")
+            if os.path.isfile(preload):
+                with open(preload) as f:
+                    for line in f:
+                        lib = line.strip()
+                        if lib:
+                            ctypes.CDLL(os.path.join(vulkan_dir, lib), mode=ctypes.RTLD_GLOBAL)
+    return "%d.%d.%d" % sys.version_info[:3]
+
+
+def _leaves(d, prefix=""):
+    """(path, value) leaves of a nested dict in sorted key order."""
+    out = []
+    for k in sorted(d.keys()):
+        v = d[k]
+        p = prefix + str(k)
+        if hasattr(v, "keys"):
+            out.extend(_leaves(v, p + "/"))
+        else:
+            out.append((p, v))
+    return out
+
+
+def _flat_np(v):
+    """One env's value as a 1-D float32 numpy array (drops the num_envs=1 batch dim)."""
+    import numpy as np
+
+    if hasattr(v, "detach"):
+        v = v.detach().cpu().numpy()
+    a = np.asarray(v, dtype=np.float32)
+    if a.ndim >= 1 and a.shape[0] == 1:
+        a = a[0]
+    return a.reshape(-1)
+
+
+class Bridge:
+    """One ManiSkill env (num_envs = 1, physx_cpu, render_backend cpu, state_dict obs)."""
+
+    def __init__(self, env_id, control_mode, max_episode_steps):
+        import gymnasium as gym
+        import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+        kwargs = dict(
+            obs_mode="state_dict",
+            control_mode=control_mode,
+            sim_backend="physx_cpu",
+            render_backend="cpu",
+            reward_mode="sparse",
+            num_envs=1,
+        )
+        if max_episode_steps:
+            kwargs["max_episode_steps"] = int(max_episode_steps)
+        self.env = gym.make(env_id, **kwargs)
+        u = self.env.unwrapped
+        self.control_hz = float(u.control_freq)
+        self.max_episode_steps = self._find_max_steps(env_id)
+        # Action layout: a Box, or a Dict of Boxes concatenated in sorted key order.
+        space = self.env.action_space
+        if hasattr(space, "spaces") and hasattr(space.spaces, "keys"):
+            self.action_keys = sorted(space.spaces.keys())
+            self.action_sizes = [int(space.spaces[k].shape[-1]) for k in self.action_keys]
+            lows = [space.spaces[k].low for k in self.action_keys]
+            highs = [space.spaces[k].high for k in self.action_keys]
+        else:
+            self.action_keys = None
+            self.action_sizes = [int(space.shape[-1])]
+            lows, highs = [space.low], [space.high]
+        self.action_dim = sum(self.action_sizes)
+        self.action_bounds = (
+            float(min(l.min() for l in lows)),
+            float(max(h.max() for h in highs)),
+        )
+        obs, _ = self.env.reset(seed=0)
+        self.proprio_layout, self.extero_layout = self._layout(obs)
+
+    def _find_max_steps(self, env_id):
+        w = self.env
+        while w is not None:
+            m = getattr(w, "_max_episode_steps", None)
+            if m:
+                return int(m)
+            w = getattr(w, "env", None)
+        from mani_skill.utils.registration import REGISTERED_ENVS
+
+        return int(REGISTERED_ENVS[env_id].max_episode_steps or 0)
+
+    @staticmethod
+    def _parts(obs):
+        proprio = [(p, v) for p, v in _leaves(obs.get("agent", {}), "agent/") if p.endswith("/qpos")]
+        extero = _leaves(obs.get("extra", {}), "extra/")
+        return proprio, extero
+
+    def _layout(self, obs):
+        proprio, extero = self._parts(obs)
+        return (
+            [(p, int(_flat_np(v).size)) for p, v in proprio],
+            [(p, int(_flat_np(v).size)) for p, v in extero],
+        )
+
+    def flatten(self, obs):
+        """[proprio..., extero...] as one contiguous float32 array."""
+        import numpy as np
+
+        proprio, extero = self._parts(obs)
+        parts = [_flat_np(v) for _, v in proprio + extero]
+        return np.ascontiguousarray(np.concatenate(parts) if parts else np.zeros(0, np.float32))
+
+    def reset(self, seed):
+        obs, _ = self.env.reset(seed=int(seed))
+        return self.flatten(obs)
+
+    def step(self, action_bytes):
+        """Step with float32 bytes; returns (obs, reward, terminated, truncated, success,
+        elapsed_steps, holding)."""
+        import numpy as np
+        import torch
+
+        a = np.frombuffer(action_bytes, dtype=np.float32)
+        a = np.clip(a, self.action_bounds[0], self.action_bounds[1])
+        if self.action_keys is None:
+            action = torch.from_numpy(a.copy()).reshape(1, -1)
+        else:
+            action, i = {}, 0
+            for k, n in zip(self.action_keys, self.action_sizes):
+                action[k] = torch.from_numpy(a[i : i + n].copy()).reshape(1, n)
+                i += n
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        scalar = lambda v: _flat_np(v)[0] if hasattr(v, "__len__") or hasattr(v, "detach") else v
+        holding = any(bool(scalar(v)) for k, v in info.items() if "grasped" in k)
+        success = bool(scalar(info["success"])) if "success" in info else False
+        elapsed = int(scalar(info.get("elapsed_steps", 0)))
+        return (
+            self.flatten(obs),
+            float(scalar(reward)),
+            bool(scalar(terminated)),
+            bool(scalar(truncated)),
+            success,
+            elapsed,
+            holding,
+        )
+
+    def close(self):
+        self.env.close()

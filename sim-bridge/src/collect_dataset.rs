@@ -1,0 +1,378 @@
+//! Expert demonstrations straight into a `crosta_models` dataset directory: episode i is
+//! collected from env seed `seed + i`, converted to an `EpisodeRecord` and appended in order.
+//!
+//! Collection runs on `threads` worker threads (each with its own env and expert); results are
+//! reordered so the dataset is identical for any thread count. Resumable: with `resume` set,
+//! an interrupted run in `out_dir` continues at `DatasetWriter::next_episode` (only episodes of
+//! complete shards survive an interruption), after checking the collection settings match.
+
+use crate::collect::{collect_episode, Episode};
+use crate::perturb::PerturbConfig;
+use crate::policy_runner::{BridgeError, BridgeResult};
+use crate::registry::{make_env, make_expert, task_kind, EnvOptions};
+use crate::tasks::TaskKind;
+use crosta_core::{Tensor, TensorU8};
+use crosta_models::data::{
+    Dataset, DatasetStats, DatasetWriter, EpisodeMeta, EpisodeRecord, Manifest,
+};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::mpsc;
+
+/// Collection settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CollectOptions {
+    /// Total episodes the dataset should hold.
+    pub episodes: usize,
+    /// Base seed: episode i uses env (and expert, perturbation) seed `seed + i`.
+    pub seed: u64,
+    /// Perturbation of the expert's view.
+    pub perturb: PerturbConfig,
+    /// Record camera images.
+    pub camera: bool,
+    /// Square image side (pixels).
+    pub image_size: usize,
+    /// Episodes per shard file.
+    pub episodes_per_shard: usize,
+    /// Continue an existing (interrupted or finished) collection in the directory.
+    pub resume: bool,
+    /// Worker threads (1 = collect on the calling thread).
+    pub threads: usize,
+}
+
+impl Default for CollectOptions {
+    fn default() -> Self {
+        CollectOptions {
+            episodes: 100,
+            seed: 0,
+            perturb: PerturbConfig::default(),
+            camera: false,
+            image_size: 64,
+            episodes_per_shard: 50,
+            resume: false,
+            threads: 2,
+        }
+    }
+}
+
+/// Id of the scripted expert of a task (stored in every episode's metadata).
+pub fn expert_id(kind: TaskKind) -> &'static str {
+    match kind {
+        TaskKind::Peg => "scripted-peg-v1",
+        TaskKind::Recall => "scripted-recall-v1",
+    }
+}
+
+/// The manifest's `collection` object for these settings (everything that determines the
+/// episodes; the episode count is not part of it, so a resumed run may extend a dataset).
+pub fn collection_settings(env_id: &str, expert: &str, o: &CollectOptions) -> serde_json::Value {
+    serde_json::json!({
+        "env": env_id,
+        "expert": expert,
+        "seed": o.seed,
+        "seed_schedule": "episode i uses env seed `seed + i`",
+        "perturb": o.perturb,
+        "camera": o.camera,
+        "image_size": o.image_size,
+    })
+}
+
+/// Converts a collected episode (clean bools → u8, windows → (start, len)).
+pub fn episode_to_record(ep: &Episode, expert: &str) -> EpisodeRecord {
+    let t = ep.len;
+    EpisodeRecord {
+        proprio: Tensor::from_vec(ep.proprio.clone(), &[t, ep.proprio_dim]),
+        extero: (ep.extero_dim > 0)
+            .then(|| Tensor::from_vec(ep.extero.clone(), &[t, ep.extero_dim])),
+        rgb: ep
+            .rgb
+            .iter()
+            .map(|f| {
+                (
+                    f.name.clone(),
+                    TensorU8::from_vec(f.data.clone(), &[t, f.height, f.width, 3]),
+                )
+            })
+            .collect(),
+        action: Tensor::from_vec(ep.actions.clone(), &[t, ep.action_dim]),
+        clean: ep.clean.iter().map(|&c| c as u8).collect(),
+        meta: EpisodeMeta {
+            seed: ep.seed,
+            success: ep.success,
+            perturbations: ep
+                .windows
+                .iter()
+                .filter(|w| w.len > 0)
+                .map(|w| (w.start, w.len))
+                .collect(),
+            expert_id: expert.to_string(),
+            had_recovery: ep.had_failure_then_recovery,
+        },
+    }
+}
+
+fn invalid(msg: String) -> BridgeError {
+    BridgeError::Sim(crate::error::SimError::InvalidOption(msg))
+}
+
+/// Collects `opts.episodes` expert episodes of `env_id` into the dataset `out_dir`, calling
+/// `progress(done, total)` after every appended episode; returns the finished dataset's stats.
+pub fn collect_to_dataset(
+    env_id: &str,
+    opts: &CollectOptions,
+    out_dir: &Path,
+    progress: &mut dyn FnMut(usize, usize),
+) -> BridgeResult<DatasetStats> {
+    let kind = task_kind(env_id)?;
+    opts.perturb.validate()?;
+    if opts.episodes_per_shard == 0 {
+        return Err(invalid("episodes_per_shard must be at least 1".into()));
+    }
+    let env_opts = EnvOptions {
+        camera: opts.camera,
+        image_size: opts.image_size,
+        max_episode_steps: None,
+    };
+    let spec = make_env(env_id, &env_opts)?.spec().clone();
+    let expert = expert_id(kind);
+    let settings = collection_settings(env_id, expert, opts);
+    let has_manifest = Manifest::path_in(out_dir).exists();
+    if has_manifest && !opts.resume {
+        return Err(invalid(format!(
+            "{} already holds a dataset; resume it (crosta collect --resume) or choose another directory",
+            out_dir.display()
+        )));
+    }
+    let mut writer = if opts.resume && has_manifest {
+        let m = Manifest::load(out_dir)?;
+        // Compare as stored: JSON text parsing may move floats by an ulp.
+        let text = serde_json::to_string(&settings).expect("settings serialize");
+        let stored: serde_json::Value = serde_json::from_str(&text).expect("settings parse");
+        if m.collection != stored {
+            return Err(invalid(format!(
+                "cannot resume {}: it was collected with settings {} but this run asks for {}",
+                out_dir.display(),
+                m.collection,
+                settings
+            )));
+        }
+        let w = DatasetWriter::resume(out_dir)?;
+        let diff = w.spec().incompatibilities(&spec);
+        if !diff.is_empty() {
+            return Err(invalid(format!(
+                "cannot resume {}: spec differs: {}",
+                out_dir.display(),
+                diff.join("; ")
+            )));
+        }
+        w
+    } else {
+        DatasetWriter::create(out_dir, &spec, settings, opts.episodes_per_shard)?
+    };
+    let start = writer.next_episode();
+    progress(start.min(opts.episodes), opts.episodes);
+    if start < opts.episodes {
+        let workers = opts.threads.clamp(1, opts.episodes - start);
+        let mut done = start;
+        let mut append = |rec: EpisodeRecord| -> BridgeResult<()> {
+            writer.append(rec)?;
+            done += 1;
+            progress(done, opts.episodes);
+            Ok(())
+        };
+        if workers == 1 {
+            let mut env = make_env(env_id, &env_opts)?;
+            let mut exp = make_expert(env_id)?;
+            for i in start..opts.episodes {
+                let seed = opts.seed.wrapping_add(i as u64);
+                let ep = collect_episode(env.as_mut(), exp.as_mut(), &opts.perturb, seed)?;
+                append(episode_to_record(&ep, expert))?;
+            }
+        } else {
+            parallel(env_id, &env_opts, opts, start, workers, expert, &mut append)?;
+        }
+    }
+    writer.finish()?;
+    Ok(DatasetStats::of(&Dataset::open(out_dir)?))
+}
+
+/// Worker w collects episodes start+w, start+w+W, …; the caller appends them in index order.
+fn parallel(
+    env_id: &str,
+    env_opts: &EnvOptions,
+    opts: &CollectOptions,
+    start: usize,
+    workers: usize,
+    expert: &str,
+    append: &mut dyn FnMut(EpisodeRecord) -> BridgeResult<()>,
+) -> BridgeResult<()> {
+    std::thread::scope(|scope| {
+        let (tx, rx) = mpsc::sync_channel::<(usize, BridgeResult<EpisodeRecord>)>(2 * workers);
+        for w in 0..workers {
+            let tx = tx.clone();
+            scope.spawn(move || {
+                let setup = || -> BridgeResult<_> {
+                    Ok((make_env(env_id, env_opts)?, make_expert(env_id)?))
+                };
+                let (mut env, mut exp) = match setup() {
+                    Ok(x) => x,
+                    Err(e) => {
+                        let _ = tx.send((start + w, Err(e)));
+                        return;
+                    }
+                };
+                for i in (start + w..opts.episodes).step_by(workers) {
+                    let seed = opts.seed.wrapping_add(i as u64);
+                    let r = collect_episode(env.as_mut(), exp.as_mut(), &opts.perturb, seed)
+                        .map(|ep| episode_to_record(&ep, expert))
+                        .map_err(BridgeError::from);
+                    let failed = r.is_err();
+                    // A closed channel means the collector stopped (error or interruption).
+                    if tx.send((i, r)).is_err() || failed {
+                        return;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        let mut ready: BTreeMap<usize, EpisodeRecord> = BTreeMap::new();
+        let mut next = start;
+        while next < opts.episodes {
+            let Ok((i, r)) = rx.recv() else {
+                return Err(invalid("a collection worker stopped unexpectedly".into()));
+            };
+            ready.insert(i, r?);
+            while let Some(rec) = ready.remove(&next) {
+                append(rec)?;
+                next += 1;
+            }
+        }
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn opts(episodes: usize, threads: usize) -> CollectOptions {
+        CollectOptions {
+            episodes,
+            seed: 11,
+            perturb: PerturbConfig {
+                prob: 0.5,
+                ..PerturbConfig::default()
+            },
+            camera: true,
+            image_size: 16,
+            episodes_per_shard: 2,
+            resume: false,
+            threads,
+        }
+    }
+
+    fn episodes(dir: &Path) -> Vec<EpisodeRecord> {
+        let ds = Dataset::open(dir).unwrap();
+        (0..ds.len()).map(|i| ds.episode(i).unwrap()).collect()
+    }
+
+    #[test]
+    fn collects_resumes_and_is_thread_count_independent() {
+        let tmp = tempfile::tempdir().unwrap();
+        let straight = tmp.path().join("straight");
+        let mut calls = vec![];
+        let stats = collect_to_dataset("planar-peg", &opts(4, 2), &straight, &mut |d, t| {
+            calls.push((d, t))
+        })
+        .unwrap();
+        assert_eq!(calls.first(), Some(&(0, 4)));
+        assert_eq!(calls.last(), Some(&(4, 4)));
+        assert_eq!(stats.episodes, 4);
+        assert!(stats.steps > 4 && stats.mean_episode_len > 1.0);
+        assert!((0.0..=1.0).contains(&stats.expert_success_rate));
+        let eps = episodes(&straight);
+        assert_eq!(eps.len(), 4);
+        let perturbed = eps
+            .iter()
+            .filter(|e| !e.meta.perturbations.is_empty())
+            .count();
+        assert!(
+            (1..=3).contains(&perturbed),
+            "perturbed episodes {perturbed}"
+        );
+        assert!(stats.perturbed_step_fraction > 0.0);
+        for (i, e) in eps.iter().enumerate() {
+            assert_eq!(e.meta.seed, 11 + i as u64);
+            assert_eq!(e.meta.expert_id, "scripted-peg-v1");
+            assert_eq!(e.rgb["top"].shape()[1..], [16, 16, 3]);
+            // Clean flags are 0 exactly inside the perturbation windows.
+            for (t, &c) in e.clean.iter().enumerate() {
+                let inside = e
+                    .meta
+                    .perturbations
+                    .iter()
+                    .any(|&(s, n)| t >= s && t < s + n);
+                assert_eq!(c == 0, inside, "episode {i} step {t}");
+            }
+        }
+
+        // One thread gives the same dataset.
+        let single = tmp.path().join("single");
+        collect_to_dataset("planar-peg", &opts(4, 1), &single, &mut |_, _| {}).unwrap();
+        assert_eq!(episodes(&single), eps);
+
+        // Interrupted during episode 3 (2 per shard: episodes 0, 1 are on disk), then resumed.
+        let resumed = tmp.path().join("resumed");
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            collect_to_dataset("planar-peg", &opts(4, 2), &resumed, &mut |d, _| {
+                if d == 3 {
+                    panic!("simulated interruption");
+                }
+            })
+        }));
+        assert!(r.is_err());
+        assert_eq!(Dataset::open(&resumed).unwrap().len(), 2);
+        let again = CollectOptions {
+            resume: true,
+            ..opts(4, 2)
+        };
+        let mut first = None;
+        collect_to_dataset("planar-peg", &again, &resumed, &mut |d, _| {
+            first.get_or_insert(d);
+        })
+        .unwrap();
+        assert_eq!(first, Some(2));
+        assert_eq!(episodes(&resumed), eps);
+        assert!(Dataset::open(&resumed).unwrap().manifest().finished);
+
+        // Resuming with other settings, or creating over an existing dataset, is an error.
+        let other = CollectOptions {
+            seed: 12,
+            ..again.clone()
+        };
+        let e = collect_to_dataset("planar-peg", &other, &resumed, &mut |_, _| {}).unwrap_err();
+        assert!(e.to_string().contains("cannot resume"), "{e}");
+        assert!(collect_to_dataset("planar-peg", &opts(4, 2), &resumed, &mut |_, _| {}).is_err());
+    }
+
+    #[test]
+    fn unknown_env_and_bad_options_are_errors() {
+        let tmp = tempfile::tempdir().unwrap();
+        let e =
+            collect_to_dataset("planar-nope", &opts(1, 1), tmp.path(), &mut |_, _| {}).unwrap_err();
+        assert!(e.to_string().contains("planar-nope"), "{e}");
+        let bad = CollectOptions {
+            perturb: PerturbConfig {
+                prob: 2.0,
+                ..PerturbConfig::default()
+            },
+            ..opts(1, 1)
+        };
+        assert!(collect_to_dataset("planar-peg", &bad, tmp.path(), &mut |_, _| {}).is_err());
+        let bad = CollectOptions {
+            image_size: 4,
+            ..opts(1, 1)
+        };
+        assert!(collect_to_dataset("planar-peg", &bad, tmp.path(), &mut |_, _| {}).is_err());
+    }
+}

@@ -1,0 +1,290 @@
+//! `ManiSkillEnv`: one ManiSkill 3 env (physx_cpu, state_dict observations) behind the `Env`
+//! trait; the GIL is held only inside Python calls, observations cross in one copy.
+
+use super::python::{bridge, py_error, with_python};
+use super::venv::{venv_from_env, VenvInfo};
+use crate::env::{Env, Observation, StepInfo, StepResult};
+use crate::error::{Result, SimError};
+use crosta_core::EnvSpec;
+use pyo3::buffer::PyBuffer;
+use pyo3::prelude::*;
+use pyo3::types::PyBytes;
+
+/// The control mode the paper's tasks use.
+pub const CONTROL_MODE: &str = "pd_joint_delta_pos";
+
+/// Named slices of a flat vector: `(path in the state dict, length)`, in order.
+pub type Layout = Vec<(String, usize)>;
+
+/// A ManiSkill 3 environment embedded through pyo3 (see the module docs for the layouts).
+pub struct ManiSkillEnv {
+    venv: VenvInfo,
+    env_id: String,
+    max_steps_override: Option<usize>,
+    bridge: Py<PyAny>,
+    spec: EnvSpec,
+    proprio_layout: Layout,
+    extero_layout: Layout,
+    done: bool,
+    /// An error from an infallible `reset`, returned by the next `step`.
+    pending: Option<String>,
+}
+
+/// Everything the Python side reports about a freshly made env.
+struct Made {
+    bridge: Py<PyAny>,
+    spec: EnvSpec,
+    proprio_layout: Layout,
+    extero_layout: Layout,
+}
+
+impl ManiSkillEnv {
+    /// Creates ManiSkill env `env_id` (e.g. `StackCube-v1`) with the venv from the environment
+    /// (`CROSTA_VENV`, else `$HOME/.cache/crosta/maniskill-venv`).
+    pub fn new(env_id: &str, max_episode_steps: Option<usize>) -> Result<Self> {
+        let venv = venv_from_env()?;
+        Self::with_venv(venv, env_id, max_episode_steps)
+    }
+
+    /// Creates `env_id` using an already located venv.
+    pub fn with_venv(
+        venv: VenvInfo,
+        env_id: &str,
+        max_episode_steps: Option<usize>,
+    ) -> Result<Self> {
+        if max_episode_steps == Some(0) {
+            return Err(SimError::InvalidOption(
+                "max_episode_steps must be positive".into(),
+            ));
+        }
+        let made = make(&venv, env_id, max_episode_steps)?;
+        Ok(ManiSkillEnv {
+            venv,
+            env_id: env_id.to_string(),
+            max_steps_override: max_episode_steps,
+            bridge: made.bridge,
+            spec: made.spec,
+            proprio_layout: made.proprio_layout,
+            extero_layout: made.extero_layout,
+            done: true,
+            pending: None,
+        })
+    }
+
+    /// Rebuilds the Python env (after an exception left it in an unknown state); call `reset` next.
+    pub fn recreate(&mut self) -> Result<()> {
+        let made = make(&self.venv, &self.env_id, self.max_steps_override)?;
+        let old = std::mem::replace(&mut self.bridge, made.bridge);
+        with_python(|py| {
+            // Best effort: the old env may be what failed.
+            let _ = old.bind(py).call_method0("close");
+        });
+        self.spec = made.spec;
+        self.proprio_layout = made.proprio_layout;
+        self.extero_layout = made.extero_layout;
+        self.done = true;
+        self.pending = None;
+        Ok(())
+    }
+
+    /// The ManiSkill env id.
+    pub fn env_id(&self) -> &str {
+        &self.env_id
+    }
+
+    /// Proprio layout: each agent's `qpos`, agents in sorted uid order.
+    pub fn proprio_layout(&self) -> &Layout {
+        &self.proprio_layout
+    }
+
+    /// Extero layout: the `extra` state dict's leaves in sorted key order.
+    pub fn extero_layout(&self) -> &Layout {
+        &self.extero_layout
+    }
+
+    /// `reset` that reports Python errors instead of deferring them to the next `step`.
+    pub fn try_reset(&mut self, seed: u64) -> Result<Observation> {
+        self.pending = None;
+        let flat = with_python(|py| -> Result<Vec<f32>> {
+            let out = self
+                .bridge
+                .bind(py)
+                .call_method1("reset", (seed,))
+                .map_err(|e| py_error(py, "ManiSkill reset", &e))?;
+            to_vec(py, &out)
+        })?;
+        let obs = self.split(flat)?;
+        self.done = false;
+        Ok(obs)
+    }
+
+    /// Steps with raw float32 bytes, no validation (tests inject malformed actions with it).
+    pub(crate) fn step_bytes(&mut self, bytes: &[u8]) -> Result<StepResult> {
+        self.step_with(bytes.len(), |buf| buf.copy_from_slice(bytes))
+    }
+
+    /// Steps with an action of `len` bytes written by `fill` straight into a Python `bytes`.
+    fn step_with(&mut self, len: usize, fill: impl FnOnce(&mut [u8])) -> Result<StepResult> {
+        let (flat, reward, terminated, truncated, success, elapsed, holding) =
+            with_python(|py| -> Result<_> {
+                let action = PyBytes::new_with(py, len, |buf| {
+                    fill(buf);
+                    Ok(())
+                })
+                .map_err(|e| py_error(py, "allocating the action", &e))?;
+                let out = self
+                    .bridge
+                    .bind(py)
+                    .call_method1("step", (action,))
+                    .map_err(|e| py_error(py, "ManiSkill step", &e))?;
+                let parsed = (|| -> PyResult<_> {
+                    let obs = out.get_item(0)?;
+                    let rest: (f32, bool, bool, bool, usize, bool) = (
+                        out.get_item(1)?.extract()?,
+                        out.get_item(2)?.extract()?,
+                        out.get_item(3)?.extract()?,
+                        out.get_item(4)?.extract()?,
+                        out.get_item(5)?.extract()?,
+                        out.get_item(6)?.extract()?,
+                    );
+                    Ok((obs, rest))
+                })()
+                .map_err(|e| py_error(py, "reading ManiSkill step result", &e))?;
+                let flat = to_vec(py, &parsed.0)?;
+                let (r, te, tr, s, el, h) = parsed.1;
+                Ok((flat, r, te, tr, s, el, h))
+            })?;
+        let obs = self.split(flat)?;
+        self.done = terminated || truncated;
+        Ok(StepResult {
+            obs,
+            reward,
+            terminated,
+            truncated,
+            success,
+            info: StepInfo {
+                elapsed_steps: elapsed,
+                holding,
+                failures: vec![],
+            },
+        })
+    }
+
+    /// Splits `[proprio..., extero...]` by the spec's dimensions.
+    fn split(&self, mut flat: Vec<f32>) -> Result<Observation> {
+        let (p, e) = (self.spec.proprio_dim, self.spec.extero_dim);
+        if flat.len() != p + e {
+            return Err(SimError::External(format!(
+                "ManiSkill observation has {} values, expected {p} proprio + {e} extero",
+                flat.len()
+            )));
+        }
+        let extero = flat.split_off(p);
+        Ok(Observation {
+            proprio: flat,
+            extero,
+            rgb: vec![],
+        })
+    }
+}
+
+impl Env for ManiSkillEnv {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    /// Resets; a Python failure yields a zero observation and is returned by the next `step`.
+    fn reset(&mut self, seed: u64) -> Observation {
+        match self.try_reset(seed) {
+            Ok(obs) => obs,
+            Err(e) => {
+                self.done = false;
+                self.pending = Some(e.to_string());
+                Observation {
+                    proprio: vec![0.0; self.spec.proprio_dim],
+                    extero: vec![0.0; self.spec.extero_dim],
+                    rgb: vec![],
+                }
+            }
+        }
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<StepResult> {
+        if let Some(msg) = self.pending.take() {
+            return Err(SimError::External(format!("reset failed earlier: {msg}")));
+        }
+        let a_dim = self.spec.action_dim;
+        if action.len() != a_dim {
+            return Err(SimError::ActionLength {
+                expected: a_dim,
+                got: action.len(),
+            });
+        }
+        if let Some(index) = action.iter().position(|v| !v.is_finite()) {
+            return Err(SimError::NonFiniteAction { index });
+        }
+        if self.done {
+            return Err(SimError::EpisodeOver);
+        }
+        self.step_with(std::mem::size_of_val(action), |buf| {
+            for (chunk, v) in buf.chunks_exact_mut(4).zip(action) {
+                chunk.copy_from_slice(&v.to_ne_bytes());
+            }
+        })
+    }
+}
+
+impl Drop for ManiSkillEnv {
+    fn drop(&mut self) {
+        with_python(|py| {
+            let _ = self.bridge.bind(py).call_method0("close");
+        });
+    }
+}
+
+/// Copies a contiguous float32 numpy array into a `Vec` (the one copy).
+fn to_vec(py: Python<'_>, obj: &Bound<'_, PyAny>) -> Result<Vec<f32>> {
+    PyBuffer::<f32>::get(obj)
+        .and_then(|b| b.to_vec(py))
+        .map_err(|e| py_error(py, "reading a ManiSkill observation buffer", &e))
+}
+
+/// Builds the Python env and reads its spec and layouts.
+fn make(venv: &VenvInfo, env_id: &str, max_episode_steps: Option<usize>) -> Result<Made> {
+    with_python(|py| -> Result<Made> {
+        let module = bridge(py, venv)?;
+        let ctx = format!("creating ManiSkill env `{env_id}`");
+        let b = module
+            .getattr("Bridge")
+            .and_then(|cls| cls.call1((env_id, CONTROL_MODE, max_episode_steps)))
+            .map_err(|e| py_error(py, &ctx, &e))?;
+        let read = || -> PyResult<(f32, usize, usize, Layout, Layout)> {
+            Ok((
+                b.getattr("control_hz")?.extract()?,
+                b.getattr("max_episode_steps")?.extract()?,
+                b.getattr("action_dim")?.extract()?,
+                b.getattr("proprio_layout")?.extract()?,
+                b.getattr("extero_layout")?.extract()?,
+            ))
+        };
+        let (control_hz, max_steps, action_dim, proprio_layout, extero_layout) =
+            read().map_err(|e| py_error(py, &ctx, &e))?;
+        let spec = EnvSpec {
+            task: format!("maniskill:{env_id}"),
+            backend: "maniskill".into(),
+            control_mode: CONTROL_MODE.into(),
+            proprio_dim: proprio_layout.iter().map(|(_, n)| n).sum(),
+            extero_dim: extero_layout.iter().map(|(_, n)| n).sum(),
+            cameras: vec![],
+            action_dim,
+            control_hz,
+            max_episode_steps: max_steps,
+        };
+        Ok(Made {
+            bridge: b.unbind(),
+            spec,
+            proprio_layout,
+            extero_layout,
+        })
+    })
+}

@@ -1,0 +1,56 @@
+//! ManiSkill 3 tasks embedded through pyo3 (feature `maniskill`): venv discovery, the embedded
+//! interpreter, and `ManiSkillEnv` (state observations, `pd_joint_delta_pos`, physx_cpu).
+//!
+//! Python: the binary links whichever libpython pyo3 was built against and loads whatever the
+//! dynamic linker finds at run time (there is no rpath); at start-up the bridge removes every
+//! other site dir from `sys.path`, adds the venv's site-packages (with its `.pth` files) first,
+//! and checks the loaded interpreter's `major.minor` against the venv's `pyvenv.cfg`. If the
+//! venv has a private Vulkan driver (`<venv>/vulkan`, made by `tools/setup-maniskill.sh`),
+//! `VK_ICD_FILENAMES` is pointed at it (unless already set) before SAPIEN starts.
+//!
+//! Layouts (stable, sorted keys): proprio = each agent's `qpos` (agents in sorted uid order,
+//! e.g. `panda_wristcam-0` then `-1`); extero = every leaf of the `extra` dict in sorted key
+//! order (e.g. StackCube: cubeA_pose, cubeA_to_cubeB_pos, cubeB_pose, tcp_pose,
+//! tcp_to_cubeA_pos, tcp_to_cubeB_pos); a Dict action space is the concatenation of its boxes
+//! in sorted key order. Actions are clipped to [-1, 1]; the reward is ManiSkill's `sparse` one.
+//!
+//! Threads: the GIL is taken only inside bridge calls (Rust-side validation and splitting run
+//! without it), and bridge calls are serialized process-wide, because ManiSkill's seeded
+//! `reset` goes through torch's global RNG. Observations cross as one float32 numpy array,
+//! copied once into a `Vec<f32>` through the buffer protocol; actions are written once into a
+//! Python `bytes`.
+
+mod env;
+mod python;
+mod venv;
+
+#[cfg(test)]
+mod tests;
+
+pub use env::{Layout, ManiSkillEnv, CONTROL_MODE};
+pub use venv::{inspect_venv, venv_dir, venv_from_env, VenvInfo, VENV_ENV_VAR};
+
+use crate::env::Env;
+use crate::error::{Result, SimError};
+use crate::registry::EnvOptions;
+
+/// Task-id prefix the registry routes here: `maniskill:<ManiSkill env id>`.
+pub const TASK_PREFIX: &str = "maniskill:";
+
+/// The four paper tasks (any other ManiSkill id is tried as well).
+pub const PAPER_TASKS: [&str; 4] = [
+    "StackCube-v1",
+    "PegInsertionSide-v1",
+    "TwoRobotStackCube-v1",
+    "UnitreeG1TransportBox-v1",
+];
+
+/// A ManiSkill env for registry options (state observations only, no cameras yet).
+pub fn make_maniskill(env_id: &str, opts: &EnvOptions) -> Result<Box<dyn Env>> {
+    if opts.camera {
+        return Err(SimError::InvalidOption(
+            "ManiSkill camera observations are not supported yet (state observations only)".into(),
+        ));
+    }
+    Ok(Box::new(ManiSkillEnv::new(env_id, opts.max_episode_steps)?))
+}

@@ -1,0 +1,141 @@
+//! `crosta collect`: expert demonstrations (optionally perturbed) of an embedded task into a
+//! dataset directory, with a progress line on stderr and the dataset's statistics at the end.
+
+use anyhow::{bail, Context, Result};
+use crosta_sim::collect_dataset::{collect_to_dataset, CollectOptions};
+use crosta_sim::PerturbConfig;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Options of `crosta collect`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Task id (see `planar-peg`, `planar-recall`).
+    #[arg(long, default_value = "planar-peg")]
+    env: String,
+    /// Episodes the dataset should hold (with --resume: in total).
+    #[arg(long)]
+    episodes: usize,
+    /// Dataset directory to create (or continue with --resume).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Probability that an episode's expert view is perturbed.
+    #[arg(long, default_value_t = 0.5, value_name = "P")]
+    perturb_prob: f64,
+    /// Perturbation window length in steps, `A..B` inclusive (or one number).
+    #[arg(long, value_name = "A..B")]
+    perturb_steps: Option<String>,
+    /// Perturbation position offset in cm, `A..B` (or one number).
+    #[arg(long, value_name = "CM")]
+    perturb_offset: Option<String>,
+    /// Base seed: episode i uses seed S + i.
+    #[arg(long, default_value_t = 0, value_name = "S")]
+    seed: u64,
+    /// Record the top-down RGB camera.
+    #[arg(long)]
+    camera: bool,
+    /// Camera image side in pixels.
+    #[arg(long, default_value_t = 64, value_name = "PX")]
+    image_size: usize,
+    /// Episodes per shard file.
+    #[arg(long, default_value_t = 50, value_name = "N")]
+    episodes_per_shard: usize,
+    /// Continue an interrupted collection in DIR (same settings required).
+    #[arg(long)]
+    resume: bool,
+    /// Collection threads.
+    #[arg(long, default_value_t = 2, value_name = "N")]
+    threads: usize,
+}
+
+/// Parses `A..B` or `A` for flag `flag` into an inclusive (lo, hi) with lo ≤ hi.
+fn parse_range<T: std::str::FromStr + PartialOrd + Copy>(flag: &str, s: &str) -> Result<(T, T)> {
+    let parse = |x: &str| {
+        x.trim()
+            .parse::<T>()
+            .ok()
+            .with_context(|| format!("{flag}: '{s}' is not a number or a range A..B"))
+    };
+    let (lo, hi) = match s.split_once("..") {
+        Some((a, b)) => (parse(a)?, parse(b.trim_start_matches('='))?),
+        None => {
+            let v = parse(s)?;
+            (v, v)
+        }
+    };
+    if lo > hi {
+        bail!("{flag}: range '{s}' has its start after its end");
+    }
+    Ok((lo, hi))
+}
+
+/// Builds the perturbation config from the flags.
+fn perturb_config(a: &Args) -> Result<PerturbConfig> {
+    let mut p = PerturbConfig {
+        prob: a.perturb_prob,
+        ..PerturbConfig::default()
+    };
+    if !(0.0..=1.0).contains(&a.perturb_prob) {
+        bail!(
+            "--perturb-prob: expected a probability in [0, 1], found {}",
+            a.perturb_prob
+        );
+    }
+    if let Some(s) = &a.perturb_steps {
+        p.len_range = parse_range("--perturb-steps", s)?;
+        if p.len_range.0 == 0 {
+            bail!("--perturb-steps: windows need at least 1 step, found '{s}'");
+        }
+    }
+    if let Some(s) = &a.perturb_offset {
+        let (lo, hi): (f32, f32) = parse_range("--perturb-offset", s)?;
+        if !(lo >= 0.0 && hi.is_finite()) {
+            bail!("--perturb-offset: expected non-negative centimetres, found '{s}'");
+        }
+        p.pos_offset = (lo / 100.0, hi / 100.0);
+    }
+    Ok(p)
+}
+
+/// Runs `crosta collect`.
+pub fn run(a: Args) -> Result<()> {
+    if a.episodes == 0 {
+        bail!("--episodes: expected at least 1");
+    }
+    let opts = CollectOptions {
+        episodes: a.episodes,
+        seed: a.seed,
+        perturb: perturb_config(&a)?,
+        camera: a.camera,
+        image_size: a.image_size,
+        episodes_per_shard: a.episodes_per_shard,
+        resume: a.resume,
+        threads: a.threads.max(1),
+    };
+    let t0 = Instant::now();
+    let mut first: Option<usize> = None;
+    let mut last_print = 0.0f64;
+    let mut progress = |done: usize, total: usize| {
+        let start = *first.get_or_insert(done);
+        let now = t0.elapsed().as_secs_f64();
+        if done < total && done > start && now - last_print < 0.25 {
+            return;
+        }
+        last_print = now;
+        let secs = t0.elapsed().as_secs_f64().max(1e-9);
+        let rate = (done - start) as f64 / secs;
+        eprint!(
+            "\rcollect {}: {done}/{total} episodes ({rate:.1} ep/s)   ",
+            a.env
+        );
+        let _ = std::io::stderr().flush();
+    };
+    let stats = collect_to_dataset(&a.env, &opts, &a.out, &mut progress)
+        .with_context(|| format!("collecting into {}", a.out.display()))?;
+    eprintln!();
+    println!("{:<27}{}", "dataset", a.out.display());
+    println!("{:<27}{:.1}", "seconds", t0.elapsed().as_secs_f64());
+    println!("{stats}");
+    Ok(())
+}

@@ -1,0 +1,94 @@
+//! `crosta eval`: success rate of a policy checkpoint by rollouts on an embedded task, per
+//! evaluation seed, with optional masked inference / shorter history; table and JSON report.
+
+use anyhow::{bail, Context, Result};
+use crosta_sim::eval::{evaluate, parse_step_mode, EvalOptions};
+use std::path::PathBuf;
+
+/// Options of `crosta eval`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Policy checkpoint (.safetensors written by `crosta train`).
+    #[arg(long, value_name = "FILE")]
+    ckpt: PathBuf,
+    /// Task id.
+    #[arg(long, default_value = "planar-peg")]
+    env: String,
+    /// Episodes per evaluation seed.
+    #[arg(long, default_value_t = 100, value_name = "N")]
+    episodes: usize,
+    /// Evaluation seeds, comma-separated (seed s uses env seeds 2^40 + s·2^24 + j).
+    #[arg(
+        long,
+        default_value = "0,1,2",
+        value_delimiter = ',',
+        value_name = "S,.."
+    )]
+    seeds: Vec<u64>,
+    /// Override of the task's step limit.
+    #[arg(long, value_name = "N")]
+    max_steps: Option<usize>,
+    /// The paper's masked inference: drop exteroceptive input for runs of up to 15 steps.
+    #[arg(long)]
+    mask_exteroceptive: bool,
+    /// Evaluate with history K (≤ the trained history).
+    #[arg(long, value_name = "K")]
+    history: Option<usize>,
+    /// Environments stepped together.
+    #[arg(long, default_value_t = 8, value_name = "B")]
+    num_envs: usize,
+    /// Transformer step mode: exact (window recompute) or cached (incremental).
+    #[arg(long, default_value = "exact", value_name = "MODE")]
+    step_mode: String,
+    /// Write the report as JSON to FILE.
+    #[arg(long, value_name = "FILE")]
+    json: Option<PathBuf>,
+}
+
+/// Runs `crosta eval`.
+pub fn run(a: Args) -> Result<()> {
+    if a.seeds.is_empty() {
+        bail!("--seeds: expected at least one seed");
+    }
+    let step_mode = parse_step_mode(&a.step_mode).context("--step-mode")?;
+    let policy = crosta_models::load_policy(&a.ckpt)
+        .with_context(|| format!("loading checkpoint {}", a.ckpt.display()))?;
+    let opts = EvalOptions {
+        episodes: a.episodes,
+        seeds: a.seeds.clone(),
+        num_envs: a.num_envs,
+        max_steps: a.max_steps,
+        mask_exteroceptive: a.mask_exteroceptive,
+        history: a.history,
+        step_mode,
+    };
+    let r = evaluate(policy.as_ref(), &a.env, &opts)
+        .with_context(|| format!("evaluating {} on {}", a.ckpt.display(), a.env))?;
+    println!(
+        "{} on {}: arch {}, history {}, step mode {}, masked inference {}",
+        a.ckpt.display(),
+        r.env_id,
+        r.arch,
+        r.history,
+        r.step_mode,
+        if r.mask_exteroceptive { "on" } else { "off" }
+    );
+    println!("{:<10}{:>10}{:>10}", "seed", "episodes", "success");
+    for (s, rate) in &r.per_seed {
+        let n = r.per_episode.iter().filter(|e| e.eval_seed == *s).count();
+        println!("{s:<10}{n:>10}{rate:>10.3}");
+    }
+    println!("{:<10}{:>10}{:>10.3}", "mean", r.episodes, r.success_rate);
+    println!("mean episode length {:.1} steps", r.mean_episode_len);
+    println!(
+        "per batch step of {} envs: policy {:.0} µs, env {:.0} µs",
+        r.num_envs, r.policy_us_per_step, r.env_us_per_step
+    );
+    if let Some(path) = &a.json {
+        let text = serde_json::to_string_pretty(&r)?;
+        std::fs::write(path, text)
+            .with_context(|| format!("--json: cannot write {}", path.display()))?;
+        println!("report written to {}", path.display());
+    }
+    Ok(())
+}
