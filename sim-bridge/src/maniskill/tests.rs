@@ -124,8 +124,7 @@ fn maniskill_python_exceptions_are_errors_and_env_recreates() {
     // 3 bytes are not a whole float32: numpy raises inside the bridge.
     let err = env
         .step_bytes(&[0u8; 3])
-        .err()
-        .expect("malformed action")
+        .expect_err("malformed action")
         .to_string();
     assert!(
         err.contains("ManiSkill step: Python raised") && err.contains("Error"),
