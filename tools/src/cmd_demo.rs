@@ -3,10 +3,10 @@
 
 use crate::plot;
 use anyhow::{bail, Context, Result};
-use crosta_models::build_policy;
 use crosta_models::config::{Arch, ModelConfig};
 use crosta_models::data::Dataset;
 use crosta_models::train::{read_metrics, TrainConfig, Trainer};
+use crosta_models::{build_policy, StepMode};
 use crosta_sim::collect_dataset::{collect_to_dataset, CollectOptions};
 use crosta_sim::eval::{eval_base_seed, evaluate, EvalOptions, EvalReport};
 use crosta_sim::{collect_episode, list_tasks, make_env, make_expert, EnvOptions, PerturbConfig};
@@ -35,13 +35,13 @@ pub struct DemoArgs {
     /// Architectures to train (comma-separated): sta, xattn, nohist, sa, tcn, lstm.
     #[arg(long, value_delimiter = ',', default_value = "sta,xattn,nohist")]
     pub archs: Vec<String>,
-    /// Demonstration episodes per task (default 200; 40 with --quick).
+    /// Demonstration episodes per task (default 200; 30 with --quick).
     #[arg(long)]
     pub episodes: Option<usize>,
-    /// Training steps per (task, arch) (default 1200; 120 with --quick).
+    /// Training steps per (task, arch) (default 250, sized to the 15-minute budget; 30 with --quick).
     #[arg(long)]
     pub steps: Option<usize>,
-    /// Evaluation episodes per (task, arch) on held-out seeds (default 100; 20 with --quick).
+    /// Evaluation episodes per (task, arch) on held-out seeds (default 100; 16 with --quick).
     #[arg(long)]
     pub eval_episodes: Option<usize>,
     /// Learning rate for the small demo models.
