@@ -9,10 +9,13 @@
 //! Quick mode: step B=1 at k ∈ {1,15,255} and B=64 at k=15.
 //! Step rows are one new step on a warm (full-window) cache. Ratios are to sta-prefix (crosta)
 //! of the same (mode, batch, k).
+//! sta-prefix rows (step and train) with k > 16 use the default lag clamp R = 16 (lags ≥ R share
+//! E_R, DESIGN §3; column "R"); k ≤ 16 and every other kernel, torch included, are exact.
 
 use crosta_core::attention::{
-    sta_backward, sta_forward_train, window_attention_backward, window_attention_forward, KvCache,
-    StaCache, StaStepConfig, StaStrategy,
+    default_lag_clamp, lag_rows, sta_backward_clamped, sta_forward_train_clamped,
+    window_attention_backward, window_attention_forward, KvCache, StaCache, StaStepConfig,
+    StaStrategy,
 };
 use crosta_core::Tensor;
 use serde::Serialize;
@@ -69,6 +72,9 @@ pub struct Row {
     /// median_us / median_us of the sta-prefix crosta row of the same (mode, batch, k).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub ratio: Option<f64>,
+    /// Lag clamp R (lags ≥ R share E_R) when the kernel used one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lag_clamp: Option<usize>,
 }
 
 const D: usize = 512;
@@ -116,6 +122,7 @@ fn row(kernel: &str, mode: &str, batch: usize, k: usize, us: f64, t: Option<usiz
         imp: "crosta".into(),
         t,
         ratio: None,
+        lag_clamp: None,
     }
 }
 
@@ -146,13 +153,21 @@ fn step_rows(b: usize, k: usize, budget: f64, rows: &mut Vec<Row>) {
             history: hist,
             strategy,
         };
-        let e = rand(&[H, hist + 1, N, DH], 5);
-        let mut cache = StaCache::new(cfg, &e);
+        let clamp = if strategy == StaStrategy::Prefix {
+            default_lag_clamp(k)
+        } else {
+            None
+        };
+        let e = rand(&[H, lag_rows(hist, clamp), N, DH], 5);
+        let mut cache = StaCache::with_lag_clamp(cfg, &e, clamp);
         for _ in 0..=k {
             cache.step(&q, &kk, &s, &v);
         }
-        let us = time_us(|| drop(cache.step(&q, &kk, &s, &v)), budget, 2000);
-        rows.push(row(name, "step", b, k, us, None));
+        let mut out = vec![0.0f32; b * H * M * DH];
+        let us = time_us(|| cache.step_into(&q, &kk, &s, &v, &mut out), budget, 2000);
+        let mut r = row(name, "step", b, k, us, None);
+        r.lag_clamp = clamp;
+        rows.push(r);
     }
     let mut kv = KvCache::new(b, H, N, DH, DH, k);
     for _ in 0..=k {
@@ -187,18 +202,23 @@ fn train_rows(b: usize, k: usize, t: usize, budget: f64, rows: &mut Vec<Row>) {
     let q = rand(&[b, H, t, M, DH], 11);
     let kk = rand(&[b, H, t, N, DH], 12);
     let s = rand(&[b, H, t, N, DH], 13);
-    let e = rand(&[H, k + 1, N, DH], 14);
+    let clamp = default_lag_clamp(k);
+    let e = rand(&[H, lag_rows(k, clamp), N, DH], 14);
     let v = rand(&[b, H, t, N, DH], 15);
     let w = rand(&[b, H, t, M, DH], 16);
     let us = time_us(
         || {
-            let (_, saved) = sta_forward_train(&q, &kk, &s, &e, &v, k);
-            drop(sta_backward(&q, &kk, &s, &e, &v, k, &saved, &w));
+            let (_, saved) = sta_forward_train_clamped(&q, &kk, &s, &e, &v, k, clamp);
+            drop(sta_backward_clamped(
+                &q, &kk, &s, &e, &v, k, clamp, &saved, &w,
+            ));
         },
         budget,
         200,
     );
-    rows.push(row("sta-prefix", "train", b, k, us, Some(t)));
+    let mut r = row("sta-prefix", "train", b, k, us, Some(t));
+    r.lag_clamp = clamp;
+    rows.push(r);
     let us = time_us(
         || {
             let (o, lse) = window_attention_forward(&q, &kk, &v, k);
@@ -289,6 +309,7 @@ fn torch_rows(
             imp: "torch".into(),
             t: v["t"].as_u64().map(|x| x as usize),
             ratio: None,
+            lag_clamp: None,
         });
     }
     Ok(rows)
@@ -362,12 +383,12 @@ pub fn run(args: &AttentionArgs) -> anyhow::Result<()> {
         r.ratio = rf.map(|x| r.median_us / x);
     }
     println!(
-        "{:<14} {:<5} {:>4} {:>4} {:>4} {:>3} {:>3} {:>4} {:>2} {:<6} {:>12} {:>9}",
-        "kernel", "mode", "B", "k", "T", "M", "N", "d", "H", "impl", "median_us", "×prefix"
+        "{:<14} {:<5} {:>4} {:>4} {:>4} {:>3} {:>3} {:>4} {:>2} {:>3} {:<6} {:>12} {:>9}",
+        "kernel", "mode", "B", "k", "T", "M", "N", "d", "H", "R", "impl", "median_us", "×prefix"
     );
     for r in &rows {
         println!(
-            "{:<14} {:<5} {:>4} {:>4} {:>4} {:>3} {:>3} {:>4} {:>2} {:<6} {:>12.1} {:>9.2}",
+            "{:<14} {:<5} {:>4} {:>4} {:>4} {:>3} {:>3} {:>4} {:>2} {:>3} {:<6} {:>12.1} {:>9.2}",
             r.kernel,
             r.mode,
             r.batch,
@@ -377,6 +398,7 @@ pub fn run(args: &AttentionArgs) -> anyhow::Result<()> {
             r.n,
             r.d,
             r.heads,
+            r.lag_clamp.map_or("-".into(), |x| x.to_string()),
             r.imp,
             r.median_us,
             r.ratio.unwrap_or(f64::NAN)
@@ -423,6 +445,14 @@ pub fn run(args: &AttentionArgs) -> anyhow::Result<()> {
         ),
         |v| v >= 10.0,
     );
+    check(
+        "torch xattn-sdpa / xattn-kv, step B=1 k=15 ≥ 1".into(),
+        r(
+            find(&rows, "xattn-sdpa", "step", 1, 15),
+            find(&rows, "xattn-kv", "step", 1, 15),
+        ),
+        |v| v >= 1.0,
+    );
     for &b in &train_b {
         for &k in &ks {
             check(
@@ -435,7 +465,7 @@ pub fn run(args: &AttentionArgs) -> anyhow::Result<()> {
             );
         }
     }
-    println!("STA / cross-attention cost ratio across k:");
+    println!("STA / cross-attention cost ratio across k (sta-prefix k > 16: lag clamp R = 16):");
     for &k in &ks {
         for &b in &batches {
             if let Some(v) = r(

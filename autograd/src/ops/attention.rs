@@ -3,13 +3,14 @@
 
 use crate::graph::{BackwardOp, Graph, Var};
 use crosta_core::attention::{
-    sta_backward, sta_forward, sta_forward_train, window_attention_backward,
-    window_attention_forward, StaSaved,
+    sta_backward_clamped, sta_forward_clamped, sta_forward_train_clamped,
+    window_attention_backward, window_attention_forward, StaSaved,
 };
 use crosta_core::Tensor;
 
 struct StaBackward {
     history: usize,
+    lag_clamp: Option<usize>,
     saved: StaSaved,
 }
 
@@ -24,13 +25,14 @@ impl BackwardOp for StaBackward {
         grad_out: &Tensor,
         needs: &[bool],
     ) -> Vec<Option<Tensor>> {
-        let g = sta_backward(
+        let g = sta_backward_clamped(
             inputs[0],
             inputs[1],
             inputs[2],
             inputs[3],
             inputs[4],
             self.history,
+            self.lag_clamp,
             &self.saved,
             grad_out,
         );
@@ -79,6 +81,23 @@ impl Graph {
     /// STA (paper eq. 2, DESIGN §3) over a sequence: q `[B,H,T,M,dk]`, k `[B,H,T,N,dk]`,
     /// s `[B,H,T,N,ds]`, lag embeddings e `[H,k+1,N,ds]`, v `[B,H,T,N,dv]` → `[B,H,T,M,dv]`.
     pub fn sta(&self, q: Var, k: Var, s: Var, e: Var, v: Var, history: usize) -> Var {
+        self.sta_clamped(q, k, s, e, v, history, None)
+    }
+
+    /// [`Graph::sta`] with a lag clamp R (DESIGN §3): lags ≥ R share E_R, so e needs only
+    /// min(R,k)+1 rows (`crosta_core::attention::lag_rows`); `None` is the exact formula.
+    /// Matches `StaCache::with_lag_clamp` in step mode (training and inference agree).
+    #[allow(clippy::too_many_arguments)]
+    pub fn sta_clamped(
+        &self,
+        q: Var,
+        k: Var,
+        s: Var,
+        e: Var,
+        v: Var,
+        history: usize,
+        lag_clamp: Option<usize>,
+    ) -> Var {
         let (qv, kv, sv, ev, vv) = (
             self.value(q),
             self.value(k),
@@ -88,11 +107,19 @@ impl Graph {
         );
         let inputs = [q, k, s, e, v];
         if self.is_inference() || !inputs.iter().any(|&x| self.requires_grad(x)) {
-            let out = sta_forward(&qv, &kv, &sv, &ev, &vv, history);
+            let out = sta_forward_clamped(&qv, &kv, &sv, &ev, &vv, history, lag_clamp);
             return self.constant_like(&inputs, out);
         }
-        let (out, saved) = sta_forward_train(&qv, &kv, &sv, &ev, &vv, history);
-        self.apply(&inputs, out, StaBackward { history, saved })
+        let (out, saved) = sta_forward_train_clamped(&qv, &kv, &sv, &ev, &vv, history, lag_clamp);
+        self.apply(
+            &inputs,
+            out,
+            StaBackward {
+                history,
+                lag_clamp,
+                saved,
+            },
+        )
     }
 
     /// Standard windowed cross-attention (paper eq. 1): queries of step t `[M,dk]` attend to
@@ -196,6 +223,36 @@ mod tests {
         let vi: Vec<_> = xs.iter().map(|x| gi.constant(x.clone())).collect();
         let oi = gi.value(gi.sta(vi[0], vi[1], vi[2], vi[3], vi[4], 2));
         assert!(oi.max_abs_diff(&want) < 1e-5);
+    }
+
+    #[test]
+    fn sta_clamped_gradcheck_and_oracle() {
+        // k = 5 with R = 2: lags 2..5 share E_2 (E has R+1 rows).
+        let (b, h, t, m, n, dk, ds, dv, k, r) = (1, 2, 7, 2, 2, 2, 2, 2, 5, 2);
+        let xs = [
+            rand(&[b, h, t, m, dk], 31),
+            rand(&[b, h, t, n, dk], 32),
+            rand(&[b, h, t, n, ds], 33),
+            rand(&[h, r + 1, n, ds], 34),
+            rand(&[b, h, t, n, dv], 35),
+        ];
+        assert_gradcheck(&xs, |g, v| {
+            g.sta_clamped(v[0], v[1], v[2], v[3], v[4], k, Some(r))
+        });
+        let g = Graph::new();
+        let v: Vec<_> = xs.iter().map(|x| g.variable(x.clone())).collect();
+        let out = g.value(g.sta_clamped(v[0], v[1], v[2], v[3], v[4], k, Some(r)));
+        let want = crosta_core::attention::sta_naive_general(
+            &xs[0],
+            &xs[1],
+            &xs[2],
+            &xs[3],
+            &xs[4],
+            Some(k),
+            r,
+            k,
+        );
+        assert!(out.max_abs_diff(&want) < 1e-5);
     }
 
     #[test]

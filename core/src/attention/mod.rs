@@ -17,6 +17,12 @@
 //! - [`sta_step::StaCache`]: step mode with `Recompute`, `Paper`, `Prefix` and `Unbounded` caches;
 //! - [`window`]: windowed attention over all tokens of W(t) (cross- or self-attention), sequence
 //!   forward/backward with online softmax, and a KV-cache step mode.
+//!
+//! Lag clamp (k > 16, [`default_lag_clamp`] = R 16): lags ≥ R share E_R, kept as a sliding sum
+//! of A, so step cost is flat in k; E then has [`lag_rows`] = R+1 rows. Sequence mode
+//! (`sta_*_clamped`) and step mode (`StaCache::with_lag_clamp`) implement the same formula, the
+//! oracle is `sta_naive_general(.., Some(k), R, k)`; k ≤ R is the paper's formula exactly.
+//! Step-mode GEMMs, exp and softmax use the AVX-512 microkernels of `fast`.
 
 pub(crate) mod fast;
 pub(crate) mod kernels;

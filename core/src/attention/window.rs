@@ -8,6 +8,7 @@
 //! The forward pass is an online softmax over one N-key block per step (only an M×N tile of
 //! scores exists at a time) and keeps the row log-sum-exp for the backward pass.
 
+use super::fast::{self, gemm_segs, softmax_scaled, Seg};
 use super::kernels::{axpy, dot, go_parallel, simd};
 use crate::Tensor;
 use rayon::prelude::*;
@@ -306,6 +307,11 @@ pub fn window_attention_naive(q: &Tensor, k: &Tensor, v: &Tensor, history: usize
 
 /// A KV cache for windowed attention in step mode: a ring buffer of the last k+1 steps of
 /// keys and values per (environment, head), with a step counter per environment.
+///
+/// Layout per (environment, head): keys transposed `[dk][(k+1)·keys]` and values
+/// `[(k+1)·keys][dv]`, so a step is two contiguous AVX-512 GEMMs, Q·K_winᵀ and softmax·V_win,
+/// over the filled ring slots (a softmax over the whole window is order-free); no per-step
+/// allocation besides the returned tensor.
 pub struct KvCache {
     batch: usize,
     heads: usize,
@@ -313,9 +319,10 @@ pub struct KvCache {
     dk: usize,
     dv: usize,
     history: usize,
-    k_ring: Vec<f32>,
+    kt_ring: Vec<f32>,
     v_ring: Vec<f32>,
     steps: Vec<usize>,
+    scratch: Vec<f32>,
 }
 
 impl KvCache {
@@ -337,9 +344,10 @@ impl KvCache {
             dk,
             dv,
             history,
-            k_ring: vec![0.0; batch * heads * cap * keys * dk],
+            kt_ring: vec![0.0; batch * heads * cap * keys * dk],
             v_ring: vec![0.0; batch * heads * cap * keys * dv],
             steps: vec![0; batch],
+            scratch: Vec::new(),
         }
     }
 
@@ -380,37 +388,38 @@ impl KvCache {
         let mut out = vec![0.0f32; b * h * m * dv];
         let steps = &self.steps;
         let history = self.history;
-        let f = |i: usize, kr: &mut [f32], vr: &mut [f32], o: &mut [f32]| {
+        let width = cap * nk;
+        let f = |i: usize, kt: &mut [f32], vr: &mut [f32], o: &mut [f32], sc: &mut Vec<f32>| {
             let t = steps[i / h];
             let slot = t % cap;
-            kr[slot * nk * dk..(slot + 1) * nk * dk]
-                .copy_from_slice(&k.data()[i * nk * dk..(i + 1) * nk * dk]);
+            let kn = &k.data()[i * nk * dk..(i + 1) * nk * dk];
+            for l in 0..dk {
+                let row = &mut kt[l * width + slot * nk..l * width + (slot + 1) * nk];
+                for (j, x) in row.iter_mut().enumerate() {
+                    *x = kn[j * dk + l];
+                }
+            }
             vr[slot * nk * dv..(slot + 1) * nk * dv]
                 .copy_from_slice(&v.data()[i * nk * dv..(i + 1) * nk * dv]);
-            let nwin = t.min(history) + 1;
-            let (kr, vr) = (&*kr, &*vr);
-            let mut lse = vec![0.0f32; m];
-            let mut sc = vec![0.0f32; nk];
-            attend(
-                &q.data()[i * m * dk..(i + 1) * m * dk],
+            // Filled slots are 0..nwin: slot = t mod (k+1) and a reset restarts at slot 0.
+            let cols = (t.min(history) + 1) * nk;
+            sc.clear();
+            sc.resize(m * cols, 0.0);
+            gemm_segs(
+                sc,
+                cols,
                 m,
-                nk,
-                dk,
-                dv,
-                scale,
-                nwin,
-                |bi| {
-                    // Chronological order, oldest first (same order as sequence mode).
-                    let sl = (t + 1 - nwin + bi) % cap;
-                    (
-                        &kr[sl * nk * dk..(sl + 1) * nk * dk],
-                        &vr[sl * nk * dv..(sl + 1) * nk * dv],
-                    )
-                },
-                o,
-                &mut lse,
-                &mut sc,
+                cols,
+                &[Seg {
+                    a: &q.data()[i * m * dk..(i + 1) * m * dk],
+                    lda: dk,
+                    b: kt,
+                    ldb: width,
+                    p: dk,
+                }],
             );
+            softmax_scaled(sc, m, cols, cols, scale);
+            fast::gemm(o, sc, &vr[..cols * dv], m, cols, dv);
         };
         let (ck, cv, co) = (
             (cap * nk * dk).max(1),
@@ -418,20 +427,22 @@ impl KvCache {
             (m * dv).max(1),
         );
         let work = b * h * (history + 1) * m * nk * (dk + dv);
-        if go_parallel(b * h, work) {
-            self.k_ring
+        if b >= 2 && go_parallel(b * h, work) {
+            self.kt_ring
                 .par_chunks_mut(ck)
                 .zip(self.v_ring.par_chunks_mut(cv))
                 .zip(out.par_chunks_mut(co))
                 .enumerate()
-                .for_each(|(i, ((kr, vr), o))| simd(|| f(i, kr, vr, o)));
+                .for_each_init(Vec::new, |sc, (i, ((kr, vr), o))| f(i, kr, vr, o, sc));
         } else {
-            self.k_ring
+            let mut sc = std::mem::take(&mut self.scratch);
+            self.kt_ring
                 .chunks_mut(ck)
                 .zip(self.v_ring.chunks_mut(cv))
                 .zip(out.chunks_mut(co))
                 .enumerate()
-                .for_each(|(i, ((kr, vr), o))| simd(|| f(i, kr, vr, o)));
+                .for_each(|(i, ((kr, vr), o))| f(i, kr, vr, o, &mut sc));
+            self.scratch = sc;
         }
         for s in &mut self.steps {
             *s += 1;
