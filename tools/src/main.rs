@@ -3,6 +3,7 @@
 
 mod bench_attention;
 mod bench_matmul;
+mod bench_policy;
 mod bench_rollout;
 mod cmd_collect;
 mod cmd_dataset;
@@ -56,6 +57,8 @@ enum BenchCmd {
     Attention(bench_attention::AttentionArgs),
     /// Env steps/s with a random and fresh STA policies, policy vs sim time.
     Rollout(bench_rollout::Args),
+    /// Policy step latency per arch: crosta (cached/exact) vs the PyTorch twin.
+    Policy(bench_policy::Args),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -64,6 +67,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             BenchCmd::Matmul(args) => bench_matmul::run(args),
             BenchCmd::Attention(a) => bench_attention::run(&a),
             BenchCmd::Rollout(a) => bench_rollout::run(a),
+            BenchCmd::Policy(a) => bench_policy::run(a),
         },
         Cmd::Dataset { what } => cmd_dataset::run(&what),
         Cmd::Train(args) => cmd_train::run(&args),

@@ -1,0 +1,385 @@
+//! `crosta bench policy`: policy step latency per architecture, crosta vs the PyTorch twin
+//! (`tools/torch_twin.py`) on the same checkpoint in the same run.
+//!
+//! Shapes: state observations with spec P = 9, E = 30, A = 8 (N = 1 + 15 = 16 state tokens,
+//! M = 8), history 15; configs `paper` (d 512, 4 layers) and `small` (d 128, 2 layers);
+//! batches 1 and 64. Optional image path (`--image`): sta with two 128×128 cameras
+//! (E = 0, N = 33), config label `<config>-img`.
+//!
+//! Impls: `crosta` (StepMode::Cached: KV / STA caches), `crosta-exact` (StepMode::Exact:
+//! recompute over W(t); transformers only — tcn/lstm always recompute their core), `torch-window`
+//! (the twin's forward_sequence over W(t) each step), `torch-cached` (the twin's incremental
+//! stepper). Every row is one step on a warm state (k+1 steps taken first); crosta and torch both
+//! use 2 threads (torch.set_num_threads(2); crosta's pool as configured, `RAYON_NUM_THREADS`).
+
+use crate::pyenv::{find_python, has_torch};
+use anyhow::{bail, Context, Result};
+use crosta_core::rng::{normal_tensor, Rng};
+use crosta_core::{CameraSpec, EnvSpec, TensorU8};
+use crosta_models::{build_policy, save_policy, Arch, ModelConfig, Policy, StepMode, StepObs};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Options of `crosta bench policy`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct Args {
+    /// Write the JSON rows to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Short run (under 2 minutes): config small only unless --configs is given, short budgets,
+    /// window-recompute rows (crosta-exact, torch-window) at B = 1 only.
+    #[arg(long)]
+    pub quick: bool,
+    /// Architectures (comma-separated; default all six).
+    #[arg(long, value_delimiter = ',')]
+    pub archs: Vec<String>,
+    /// Model presets (comma-separated: paper, small; default paper,small, quick: small).
+    #[arg(long, value_delimiter = ',')]
+    pub configs: Vec<String>,
+    /// Batch sizes (comma-separated; default 1,64).
+    #[arg(long, value_delimiter = ',')]
+    pub batches: Vec<usize>,
+    /// Also time the image-encoder path (sta, two 128×128 cameras).
+    #[arg(long)]
+    pub image: bool,
+    /// Skip the PyTorch rows.
+    #[arg(long)]
+    pub no_torch: bool,
+    /// Virtualenv with PyTorch (default: $CROSTA_VENV, then ~/.cache/crosta/maniskill-venv).
+    #[arg(long)]
+    pub venv: Option<PathBuf>,
+}
+
+/// One JSON row.
+#[derive(Serialize, Deserialize, Debug, Clone)]
+pub struct Row {
+    /// Architecture name.
+    pub arch: String,
+    /// Config label (`paper`, `small`, `paper-img`, …).
+    pub config: String,
+    /// Batch size (environments stepped together).
+    pub batch: usize,
+    /// `crosta`, `crosta-exact`, `torch-window` or `torch-cached`.
+    #[serde(rename = "impl")]
+    pub imp: String,
+    /// Median latency of one step in milliseconds.
+    pub median_ms: f64,
+}
+
+/// The paper's state-observation spec: P = 9, E = 30, A = 8.
+fn state_spec() -> EnvSpec {
+    EnvSpec {
+        task: "bench-policy".into(),
+        backend: "embedded".into(),
+        control_mode: "pd_joint_delta_pos".into(),
+        proprio_dim: 9,
+        extero_dim: 30,
+        cameras: Vec::new(),
+        action_dim: 8,
+        control_hz: 20.0,
+        max_episode_steps: 200,
+    }
+}
+
+/// Two 128×128 cameras, no exteroceptive vector.
+fn image_spec() -> EnvSpec {
+    let cam = |name: &str| CameraSpec {
+        name: name.into(),
+        height: 128,
+        width: 128,
+    };
+    EnvSpec {
+        extero_dim: 0,
+        cameras: vec![cam("base"), cam("hand")],
+        ..state_spec()
+    }
+}
+
+fn obs(spec: &EnvSpec, b: usize, seed: u64, start: bool) -> StepObs {
+    let mut rng = Rng::new(seed);
+    StepObs {
+        proprio: normal_tensor(&mut rng, &[b, spec.proprio_dim], 0.0, 1.0),
+        extero: (spec.extero_dim > 0)
+            .then(|| normal_tensor(&mut rng, &[b, spec.extero_dim], 0.0, 1.0)),
+        rgb: spec
+            .cameras
+            .iter()
+            .map(|c| {
+                let n = b * c.height * c.width * 3;
+                TensorU8::from_vec(
+                    (0..n).map(|_| rng.below(256) as u8).collect(),
+                    &[b, c.height, c.width, 3],
+                )
+            })
+            .collect(),
+        extero_present: vec![true; b],
+        episode_start: vec![start; b],
+    }
+}
+
+/// Median ms of `f` after the warm-up done by the caller: ≥ `min_reps`, up to `budget_s`.
+fn median_ms(mut f: impl FnMut() -> Result<()>, budget_s: f64, min_reps: usize) -> Result<f64> {
+    let start = Instant::now();
+    let mut v = Vec::new();
+    while v.len() < min_reps || (start.elapsed().as_secs_f64() < budget_s && v.len() < 500) {
+        let t0 = Instant::now();
+        f()?;
+        v.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    Ok(v[v.len() / 2])
+}
+
+/// crosta step latency of `policy` in `mode` at batch `b` (warm: k+1 steps first).
+fn crosta_ms(
+    policy: &dyn Policy,
+    b: usize,
+    mode: StepMode,
+    budget: f64,
+    min_reps: usize,
+) -> Result<f64> {
+    let spec = policy.spec();
+    let first = obs(spec, b, 1, true);
+    let next = obs(spec, b, 2, false);
+    let mut st = policy.new_state(b).with_mode(mode);
+    policy.step(&mut st, &first)?;
+    for _ in 0..policy.config().history {
+        policy.step(&mut st, &next)?;
+    }
+    median_ms(
+        || policy.step(&mut st, &next).map(drop).map_err(Into::into),
+        budget,
+        min_reps,
+    )
+}
+
+fn twin_script() -> Option<PathBuf> {
+    let mut c: Vec<PathBuf> = Vec::new();
+    if let Ok(p) = std::env::var("CROSTA_TORCH_TWIN") {
+        c.push(p.into());
+    }
+    c.push("tools/torch_twin.py".into());
+    c.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("torch_twin.py"));
+    c.into_iter().find(|p| p.exists())
+}
+
+/// One case to time with torch: checkpoint, config label, batches, impls.
+struct TorchCase {
+    ckpt: PathBuf,
+    label: String,
+    batches: Vec<usize>,
+    impls: Vec<&'static str>,
+}
+
+/// Runs the twin's bench on `case`; rows or a one-line reason.
+fn torch_rows(py: &Path, case: &TorchCase, budget: f64, min_reps: usize) -> Result<Vec<Row>> {
+    let script = twin_script().context("tools/torch_twin.py not found (set CROSTA_TORCH_TWIN)")?;
+    let join = |v: &[String]| v.join(",");
+    let out = std::process::Command::new(py)
+        .arg(&script)
+        .arg("bench")
+        .arg("--ckpt")
+        .arg(&case.ckpt)
+        .args(["--labels", &case.label])
+        .args([
+            "--batches",
+            &join(
+                &case
+                    .batches
+                    .iter()
+                    .map(|b| b.to_string())
+                    .collect::<Vec<_>>(),
+            ),
+        ])
+        .args([
+            "--impls",
+            &join(&case.impls.iter().map(|s| s.to_string()).collect::<Vec<_>>()),
+        ])
+        .args(["--threads", "2", "--budget", &budget.to_string()])
+        .args(["--min-reps", &min_reps.to_string()])
+        .output()
+        .with_context(|| format!("cannot run {}", py.display()))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        bail!(
+            "torch_twin.py bench failed: {}",
+            err.lines().last().unwrap_or("")
+        );
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('['))
+        .unwrap_or("[]");
+    serde_json::from_str(line).with_context(|| format!("bad torch rows: {line}"))
+}
+
+fn print_table(rows: &[Row]) {
+    let impls = ["crosta", "crosta-exact", "torch-window", "torch-cached"];
+    println!(
+        "{:<7} {:<10} {:>5} {:>12} {:>13} {:>13} {:>13}",
+        "arch", "config", "B", impls[0], impls[1], impls[2], impls[3]
+    );
+    let mut keys: Vec<(String, String, usize)> = Vec::new();
+    for r in rows {
+        let k = (r.config.clone(), r.arch.clone(), r.batch);
+        if !keys.contains(&k) {
+            keys.push(k);
+        }
+    }
+    for (config, arch, b) in keys {
+        let cell = |imp: &str| {
+            rows.iter()
+                .find(|r| r.config == config && r.arch == arch && r.batch == b && r.imp == imp)
+                .map_or("-".to_string(), |r| format!("{:.3} ms", r.median_ms))
+        };
+        println!(
+            "{:<7} {:<10} {:>5} {:>12} {:>13} {:>13} {:>13}",
+            arch,
+            config,
+            b,
+            cell(impls[0]),
+            cell(impls[1]),
+            cell(impls[2]),
+            cell(impls[3])
+        );
+    }
+}
+
+/// Entry point.
+pub fn run(args: Args) -> Result<()> {
+    let archs: Vec<Arch> = if args.archs.is_empty() {
+        Arch::ALL.to_vec()
+    } else {
+        args.archs
+            .iter()
+            .map(|a| Arch::parse(a))
+            .collect::<std::result::Result<_, _>>()?
+    };
+    let configs: Vec<String> = match (&args.configs, args.quick) {
+        (c, _) if !c.is_empty() => c.clone(),
+        (_, true) => vec!["small".into()],
+        (_, false) => vec!["paper".into(), "small".into()],
+    };
+    let batches = if args.batches.is_empty() {
+        vec![1, 64]
+    } else {
+        args.batches.clone()
+    };
+    let (budget, min_reps) = if args.quick { (0.15, 3) } else { (0.6, 5) };
+    let py = if args.no_torch {
+        None
+    } else {
+        match find_python(args.venv.as_deref()) {
+            Some(p) if has_torch(&p) => Some(p),
+            _ => {
+                eprintln!(
+                    "note: no python with torch found: torch rows skipped (--venv / $CROSTA_VENV)"
+                );
+                None
+            }
+        }
+    };
+    let dir = std::env::temp_dir().join(format!("crosta-bench-policy-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut rows = Vec::new();
+    let mut torch_failed = false;
+    let mut cases: Vec<(Arch, String, EnvSpec, ModelConfig)> = Vec::new();
+    for c in &configs {
+        for &a in &archs {
+            cases.push((a, c.clone(), state_spec(), ModelConfig::preset(c, a)?));
+        }
+        if args.image && archs.contains(&Arch::Sta) {
+            cases.push((
+                Arch::Sta,
+                format!("{c}-img"),
+                image_spec(),
+                ModelConfig::preset(c, Arch::Sta)?,
+            ));
+        }
+    }
+    for (arch, label, spec, cfg) in cases {
+        let policy = build_policy(&cfg, &spec, 0)?;
+        let image = !spec.cameras.is_empty();
+        let mut torch_impls = Vec::new();
+        for &b in &batches {
+            // Window recompute (Exact / torch-window) costs seconds a step at B = 64 with two
+            // 128×128 cameras, and ~1 s at B = 64 in general: B = 1 only there and in --quick.
+            let recompute = b == 1 || !(image || args.quick);
+            let exact = (arch.is_decoder() || arch == Arch::Sa) && recompute;
+            let mut push = |imp: &str, ms: f64| {
+                eprintln!("{} {label} B={b} {imp}: {ms:.3} ms", arch.name());
+                rows.push(Row {
+                    arch: arch.name().into(),
+                    config: label.clone(),
+                    batch: b,
+                    imp: imp.into(),
+                    median_ms: ms,
+                });
+            };
+            push(
+                "crosta",
+                crosta_ms(policy.as_ref(), b, StepMode::Cached, budget, min_reps)?,
+            );
+            if exact {
+                push(
+                    "crosta-exact",
+                    crosta_ms(policy.as_ref(), b, StepMode::Exact, budget, min_reps)?,
+                );
+            }
+            torch_impls.push((b, recompute));
+        }
+        let Some(py) = py.as_ref().filter(|_| !torch_failed) else {
+            continue;
+        };
+        let ckpt = dir.join(format!("{}-{label}.safetensors", arch.name()));
+        save_policy(&ckpt, policy.as_ref(), &BTreeMap::new())?;
+        // One twin call per impl set (torch-window only where recompute rows are timed).
+        let mut groups: Vec<TorchCase> = Vec::new();
+        for (b, window) in torch_impls {
+            let impls: Vec<&'static str> = if window {
+                vec!["torch-window", "torch-cached"]
+            } else {
+                vec!["torch-cached"]
+            };
+            match groups.iter_mut().find(|g| g.impls == impls) {
+                Some(g) => g.batches.push(b),
+                None => groups.push(TorchCase {
+                    ckpt: ckpt.clone(),
+                    label: label.clone(),
+                    batches: vec![b],
+                    impls,
+                }),
+            }
+        }
+        for g in &groups {
+            match torch_rows(py, g, budget, min_reps) {
+                Ok(r) => {
+                    for x in &r {
+                        eprintln!(
+                            "{} {} B={} {}: {:.3} ms",
+                            x.arch, x.config, x.batch, x.imp, x.median_ms
+                        );
+                    }
+                    rows.extend(r);
+                }
+                Err(e) => {
+                    eprintln!("note: torch rows skipped: {e:#}");
+                    torch_failed = true;
+                }
+            }
+        }
+        let _ = std::fs::remove_file(&ckpt);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    print_table(&rows);
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&rows)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {} rows to {}", rows.len(), path.display());
+    }
+    Ok(())
+}
