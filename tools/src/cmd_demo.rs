@@ -200,6 +200,9 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             let eopts = EvalOptions {
                 episodes: b.eval_episodes,
                 seeds: vec![args.seed + 1000],
+                // Incremental per-layer caches (the paper's Q/K/S caching): the fast path.
+                step_mode: StepMode::Cached,
+                num_envs: 16,
                 ..EvalOptions::default()
             };
             let rep: EvalReport = evaluate(policy.as_ref(), task, &eopts)
