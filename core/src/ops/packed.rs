@@ -15,7 +15,7 @@ const KC: usize = 256;
 const MC: usize = 144;
 
 /// Work (flops) below which the kernels here stay on the calling thread.
-pub const PAR_MIN_FLOPS: usize = 1 << 21;
+pub const PAR_MIN_FLOPS: usize = 12 << 20;
 
 /// Instruction-set path of the microkernels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -1034,8 +1034,8 @@ mod tests {
             }
         }
         // Big enough to cross PAR_MIN_FLOPS, so the threaded split runs.
-        let x = rand(&[16, 256], 4);
-        let w = rand(&[520, 256], 5);
+        let x = rand(&[32, 512], 4);
+        let w = rand(&[520, 512], 5);
         let want = matmul_naive(&x, &w, false, true);
         let got = PackedMatrix::pack(&w).linear(&x, None);
         assert!(got.max_abs_diff(&want) < 1e-4);
