@@ -35,13 +35,13 @@ pub struct DemoArgs {
     /// Architectures to train (comma-separated): sta, xattn, nohist, sa, tcn, lstm.
     #[arg(long, value_delimiter = ',', default_value = "sta,xattn,nohist")]
     pub archs: Vec<String>,
-    /// Demonstration episodes per task (default 200; 30 with --quick).
+    /// Demonstration episodes per task (default 200; 40 with --quick).
     #[arg(long)]
     pub episodes: Option<usize>,
-    /// Training steps per (task, arch) (default 250, sized to the 15-minute budget; 30 with --quick).
+    /// Training steps per (task, arch) (default 500, sized to the 15-minute budget; 80 with --quick).
     #[arg(long)]
     pub steps: Option<usize>,
-    /// Evaluation episodes per (task, arch) on held-out seeds (default 100; 16 with --quick).
+    /// Evaluation episodes per (task, arch) on held-out seeds (default 100; 20 with --quick).
     #[arg(long)]
     pub eval_episodes: Option<usize>,
     /// Learning rate for the small demo models.
@@ -62,10 +62,11 @@ struct Budget {
 }
 
 fn budget(a: &DemoArgs) -> Budget {
+    // Sized to the budgets on 2 cores (default ≤ 15 min, quick ≤ 3 min) at today's speeds.
     let (e, s, v) = if a.quick {
-        (40, 120, 20)
+        (40, 80, 20)
     } else {
-        (200, 1200, 100)
+        (200, 500, 100)
     };
     Budget {
         episodes: a.episodes.unwrap_or(e),
