@@ -17,7 +17,7 @@ use crate::policy::{
 };
 use crate::xattn::{xattn_seq, XattnCache};
 use crosta_autograd::{Graph, ParamId, ParamStore, Var};
-use crosta_core::attention::{KvCache, StaCache, StaStepConfig, StaStrategy};
+use crosta_core::attention::{to_heads, KvCache, StaCache, StaStepConfig, StaStrategy};
 use crosta_core::rng::Rng;
 use crosta_core::{EnvSpec, Tensor};
 
@@ -43,11 +43,14 @@ impl SelfAttn {
     /// Sequence mode: `[B,T,X,d]` → `[B,T,X,d]`, step t sees all tokens of W(t).
     pub fn seq(&self, c: Ctx, x: Var, heads: usize, k: usize) -> Var {
         let g = c.g;
-        let q = split_heads(g, self.q.fwd(c, x), heads);
-        let kk = split_heads(g, self.k.fwd(c, x), heads);
-        let v = split_heads(g, self.v.fwd(c, x), heads);
-        let a = g.window_self_attention(q, kk, v, k);
-        self.o.fwd(c, merge_heads(g, a))
+        let a = g.window_attention_tokens(
+            self.q.fwd(c, x),
+            self.k.fwd(c, x),
+            self.v.fwd(c, x),
+            heads,
+            k,
+        );
+        self.o.fwd(c, a)
     }
 
     /// Step mode: `[B,1,X,d]` through the layer's KV cache.
@@ -476,25 +479,29 @@ impl DecoderPolicy {
             let a = blk.self_attn.seq(c, blk.norm1.fwd(c, x), h, k);
             x = g.add(x, a);
             let cr = &blk.cross;
-            let q = split_heads(g, cr.q.fwd(c, blk.norm2.fwd(c, x)), h);
-            let kz = split_heads(g, cr.k.fwd(c, z), h);
-            let vz = split_heads(g, cr.v.fwd(c, z), h);
+            let q = cr.q.fwd(c, blk.norm2.fwd(c, x));
+            let (kz, vz) = (cr.k.fwd(c, z), cr.v.fwd(c, z));
             let a = match &cr.s {
-                // STA, paper eq. 2 (fused prefix form).
+                // STA, paper eq. 2 (fused prefix form; heads split inside the op).
                 Some(sl) => {
-                    let s = split_heads(g, sl.fwd(c, z), h);
+                    let s = sl.fwd(c, z);
                     let e = self.lag_heads(c, l);
                     if let Some(cap) = capture.as_deref_mut() {
-                        cap.push(((*g.value(s)).clone(), (*g.value(e)).clone()));
+                        cap.push((to_heads(&g.value(s), h), (*g.value(e)).clone()));
                     }
-                    g.sta(q, kz, s, e, vz, k)
+                    g.sta_tokens(q, kz, s, e, vz, h, k, None)
                 }
                 None => {
                     let (ke, ve) = self.lag_kv(c, l);
-                    xattn_seq(g, q, kz, vz, ke, ve, k)
+                    let (q, kz, vz) = (
+                        split_heads(g, q, h),
+                        split_heads(g, kz, h),
+                        split_heads(g, vz, h),
+                    );
+                    merge_heads(g, xattn_seq(g, q, kz, vz, ke, ve, k))
                 }
             };
-            x = g.add(x, cr.o.fwd(c, merge_heads(g, a)));
+            x = g.add(x, cr.o.fwd(c, a));
             let f = blk.ffn.fwd(c, blk.norm3.fwd(c, x), Act::Gelu);
             x = g.add(x, f);
         }

@@ -150,11 +150,9 @@ impl XattnCache {
                         }
                     }
                     let mx = sc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    let mut z = 0.0f32;
-                    sc.iter_mut().for_each(|s| {
-                        *s = (*s - mx).exp();
-                        z += *s;
-                    });
+                    sc.iter_mut()
+                        .for_each(|s| *s = crosta_core::ops::fastmath::exp_f32(*s - mx));
+                    let z: f32 = sc.iter().sum();
                     let o = &mut out[(i * m + mm) * dh..(i * m + mm + 1) * dh];
                     for w in 0..nwin {
                         let tau = t + 1 - nwin + w;

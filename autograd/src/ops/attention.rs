@@ -3,7 +3,7 @@
 
 use crate::graph::{BackwardOp, Graph, Var};
 use crosta_core::attention::{
-    sta_backward_clamped, sta_forward_clamped, sta_forward_train_clamped,
+    from_heads, sta_backward_clamped, sta_forward_clamped, sta_forward_train_clamped, to_heads,
     window_attention_backward, window_attention_forward, StaSaved,
 };
 use crosta_core::Tensor;
@@ -77,7 +77,169 @@ impl BackwardOp for WindowBackward {
     }
 }
 
+/// Head-major copies of the token-major inputs, kept for the backward pass.
+struct Heads {
+    heads: usize,
+    q: Tensor,
+    k: Tensor,
+    s: Tensor,
+    v: Tensor,
+}
+
+struct StaTokensBackward {
+    history: usize,
+    lag_clamp: Option<usize>,
+    saved: StaSaved,
+    h: Heads,
+}
+
+impl BackwardOp for StaTokensBackward {
+    fn name(&self) -> &'static str {
+        "sta"
+    }
+    fn backward(
+        &self,
+        inputs: &[&Tensor],
+        _output: &Tensor,
+        grad_out: &Tensor,
+        needs: &[bool],
+    ) -> Vec<Option<Tensor>> {
+        let h = &self.h;
+        let g = sta_backward_clamped(
+            &h.q,
+            &h.k,
+            &h.s,
+            inputs[3],
+            &h.v,
+            self.history,
+            self.lag_clamp,
+            &self.saved,
+            &to_heads(grad_out, h.heads),
+        );
+        let (dq, dk, ds, dv) = (
+            from_heads(&g.dq),
+            from_heads(&g.dk),
+            from_heads(&g.ds),
+            from_heads(&g.dv),
+        );
+        [dq, dk, ds, g.de, dv]
+            .into_iter()
+            .zip(needs)
+            .map(|(t, &n)| n.then_some(t))
+            .collect()
+    }
+}
+
+struct WindowTokensBackward {
+    history: usize,
+    lse: Tensor,
+    out: Tensor,
+    h: Heads,
+}
+
+impl BackwardOp for WindowTokensBackward {
+    fn name(&self) -> &'static str {
+        "window_attention"
+    }
+    fn backward(
+        &self,
+        _inputs: &[&Tensor],
+        _output: &Tensor,
+        grad_out: &Tensor,
+        needs: &[bool],
+    ) -> Vec<Option<Tensor>> {
+        let h = &self.h;
+        let (dq, dk, dv) = window_attention_backward(
+            &h.q,
+            &h.k,
+            &h.v,
+            self.history,
+            &self.out,
+            &self.lse,
+            &to_heads(grad_out, h.heads),
+        );
+        [dq, dk, dv]
+            .into_iter()
+            .zip(needs)
+            .map(|(t, &n)| n.then(|| from_heads(&t)))
+            .collect()
+    }
+}
+
 impl Graph {
+    /// [`Graph::sta_clamped`] on token-major activations: q `[B,T,M,H·dk]`, k `[B,T,N,H·dk]`,
+    /// s `[B,T,N,H·ds]`, v `[B,T,N,H·dv]` (e stays `[H,L,N,ds]`) → `[B,T,M,H·dv]`. The head
+    /// split and merge happen inside the op, so the model needs no reshape/permute nodes.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sta_tokens(
+        &self,
+        q: Var,
+        k: Var,
+        s: Var,
+        e: Var,
+        v: Var,
+        heads: usize,
+        history: usize,
+        lag_clamp: Option<usize>,
+    ) -> Var {
+        let h = Heads {
+            heads,
+            q: to_heads(&self.value(q), heads),
+            k: to_heads(&self.value(k), heads),
+            s: to_heads(&self.value(s), heads),
+            v: to_heads(&self.value(v), heads),
+        };
+        let ev = self.value(e);
+        let inputs = [q, k, s, e, v];
+        if self.is_inference() || !inputs.iter().any(|&x| self.requires_grad(x)) {
+            let out = sta_forward_clamped(&h.q, &h.k, &h.s, &ev, &h.v, history, lag_clamp);
+            return self.constant_like(&inputs, from_heads(&out));
+        }
+        let (out, saved) =
+            sta_forward_train_clamped(&h.q, &h.k, &h.s, &ev, &h.v, history, lag_clamp);
+        self.apply(
+            &inputs,
+            from_heads(&out),
+            StaTokensBackward {
+                history,
+                lag_clamp,
+                saved,
+                h,
+            },
+        )
+    }
+
+    /// [`Graph::window_self_attention`] / [`Graph::cross_attention`] on token-major
+    /// activations: q `[B,T,M,H·dk]`, k `[B,T,N,H·dk]`, v `[B,T,N,H·dv]` → `[B,T,M,H·dv]`.
+    pub fn window_attention_tokens(
+        &self,
+        q: Var,
+        k: Var,
+        v: Var,
+        heads: usize,
+        history: usize,
+    ) -> Var {
+        let h = Heads {
+            heads,
+            q: to_heads(&self.value(q), heads),
+            k: to_heads(&self.value(k), heads),
+            s: Tensor::zeros(&[0]),
+            v: to_heads(&self.value(v), heads),
+        };
+        let (out, lse) = window_attention_forward(&h.q, &h.k, &h.v, history);
+        let tokens = from_heads(&out);
+        self.apply(
+            &[q, k, v],
+            tokens,
+            WindowTokensBackward {
+                history,
+                lse,
+                out,
+                h,
+            },
+        )
+    }
+
     /// STA (paper eq. 2, DESIGN §3) over a sequence: q `[B,H,T,M,dk]`, k `[B,H,T,N,dk]`,
     /// s `[B,H,T,N,ds]`, lag embeddings e `[H,k+1,N,ds]`, v `[B,H,T,N,dv]` → `[B,H,T,M,dv]`.
     pub fn sta(&self, q: Var, k: Var, s: Var, e: Var, v: Var, history: usize) -> Var {
@@ -270,6 +432,48 @@ mod tests {
                 rand(&[b, h, t, m, dv], 23),
             ];
             assert_gradcheck(&ys, |g, v| g.window_self_attention(v[0], v[1], v[2], k));
+        }
+    }
+
+    #[test]
+    fn token_major_ops_gradcheck_and_equal_head_major() {
+        use crosta_core::attention::{from_heads, to_heads};
+        // (b, h, t, m, n, dh, k, clamp): sliding window, and a clamped one.
+        for &(b, h, t, m, n, dh, k, clamp) in
+            &[(2, 2, 4, 2, 3, 2, 1, None), (1, 2, 6, 2, 2, 2, 4, Some(2))]
+        {
+            let d = h * dh;
+            let lags = clamp.map_or(k, |r: usize| r.min(k)) + 1;
+            let xs = [
+                rand(&[b, t, m, d], 41),
+                rand(&[b, t, n, d], 42),
+                rand(&[b, t, n, d], 43),
+                rand(&[h, lags, n, dh], 44),
+                rand(&[b, t, n, d], 45),
+            ];
+            assert_gradcheck(&xs, |g, v| {
+                g.sta_tokens(v[0], v[1], v[2], v[3], v[4], h, k, clamp)
+            });
+            let g = Graph::new();
+            let v: Vec<_> = xs.iter().map(|x| g.variable(x.clone())).collect();
+            let got = g.value(g.sta_tokens(v[0], v[1], v[2], v[3], v[4], h, k, clamp));
+            let hm = |i: usize| g.constant(to_heads(&xs[i], h));
+            let want = g.value(g.sta_clamped(hm(0), hm(1), hm(2), v[3], hm(4), k, clamp));
+            assert!(got.max_abs_diff(&from_heads(&want)) < 1e-6);
+            let ys = [
+                rand(&[b, t, m, d], 51),
+                rand(&[b, t, n, d], 52),
+                rand(&[b, t, n, d], 53),
+            ];
+            assert_gradcheck(&ys, |g, v| {
+                g.window_attention_tokens(v[0], v[1], v[2], h, k)
+            });
+            let g = Graph::new();
+            let v: Vec<_> = ys.iter().map(|x| g.variable(x.clone())).collect();
+            let got = g.value(g.window_attention_tokens(v[0], v[1], v[2], h, k));
+            let hm = |i: usize| g.constant(to_heads(&ys[i], h));
+            let want = g.value(g.cross_attention(hm(0), hm(1), hm(2), k));
+            assert!(got.max_abs_diff(&from_heads(&want)) < 1e-6);
         }
     }
 }

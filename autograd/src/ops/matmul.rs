@@ -2,7 +2,7 @@
 //! and `linear` (x · Wᵀ + b, PyTorch weight layout).
 
 use crate::graph::{BackwardOp, Graph, Var};
-use crosta_core::ops::matmul::{linear, matmul};
+use crosta_core::ops::matmul::{gemm_slices, linear, matmul};
 use crosta_core::Tensor;
 
 struct MatmulBackward {
@@ -88,15 +88,42 @@ impl BackwardOp for LinearBackward {
         let (x, w) = (inputs[0], inputs[1]);
         let (out_f, in_f) = (w.shape()[0], w.shape()[1]);
         let rows = x.numel() / in_f.max(1);
-        let dy2 = dy.reshaped(&[rows, out_f]);
-        let x2 = x.reshaped(&[rows, in_f]);
-        let dx = needs[0].then(|| matmul(&dy2, w, false, false).reshape(x.shape()));
-        let dw = needs[1].then(|| matmul(&dy2, &x2, true, false));
+        // Straight on the flat buffers: dX = dY·W `[rows,in]`, dW = dYᵀ·X `[out,in]`.
+        let dx = needs[0].then(|| {
+            let mut dx = Tensor::zeros(x.shape());
+            gemm_slices(
+                dx.data_mut(),
+                dy.data(),
+                w.data(),
+                rows,
+                out_f,
+                in_f,
+                false,
+                false,
+                false,
+            );
+            dx
+        });
+        let dw = needs[1].then(|| {
+            let mut dw = Tensor::zeros(&[out_f, in_f]);
+            gemm_slices(
+                dw.data_mut(),
+                dy.data(),
+                x.data(),
+                out_f,
+                rows,
+                in_f,
+                true,
+                false,
+                false,
+            );
+            dw
+        });
         let mut res = vec![dx, dw];
         if self.has_bias {
             res.push(needs[2].then(|| {
                 let mut db = Tensor::zeros(&[out_f]);
-                for row in dy2.data().chunks(out_f) {
+                for row in dy.data().chunks(out_f) {
                     db.data_mut()
                         .iter_mut()
                         .zip(row)

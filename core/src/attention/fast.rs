@@ -95,11 +95,10 @@ pub(crate) fn softmax_scaled(x: &mut [f32], rows: usize, cols: usize, ld: usize,
     for r in 0..rows {
         let row = &mut x[r * ld..r * ld + cols];
         let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0f32;
         for v in row.iter_mut() {
-            *v = ((*v - mx) * scale).exp();
-            sum += *v;
+            *v = crate::ops::fastmath::exp_f32((*v - mx) * scale);
         }
+        let sum: f32 = row.iter().sum();
         let inv = 1.0 / sum;
         row.iter_mut().for_each(|v| *v *= inv);
     }

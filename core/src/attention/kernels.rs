@@ -147,11 +147,10 @@ pub(crate) fn gemm_tn(out: &mut [f32], a: &[f32], b: &[f32], p: usize, m: usize,
 pub(crate) fn softmax_rows(x: &mut [f32], cols: usize) {
     for row in x.chunks_mut(cols) {
         let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0f32;
         for v in row.iter_mut() {
-            *v = (*v - mx).exp();
-            sum += *v;
+            *v = crate::ops::fastmath::exp_f32(*v - mx);
         }
+        let sum: f32 = row.iter().sum();
         let inv = 1.0 / sum;
         for v in row.iter_mut() {
             *v *= inv;

@@ -25,11 +25,13 @@
 //! Step-mode GEMMs, exp and softmax use the AVX-512 microkernels of `fast`.
 
 pub(crate) mod fast;
+pub mod heads;
 pub(crate) mod kernels;
 pub mod sta;
 pub mod sta_step;
 pub mod window;
 
+pub use heads::{from_heads, to_heads};
 pub use sta::{
     sta_backward, sta_backward_clamped, sta_forward, sta_forward_clamped, sta_forward_train,
     sta_forward_train_clamped, sta_naive, sta_naive_general, sta_paper, StaDims, StaGrads,

@@ -2,7 +2,7 @@
 //! reassociated (prefix) form with its backward pass — no [T,T,N,N] tensor is ever built.
 
 use super::kernels::{
-    add_into, gemm_nn, gemm_nn_sum, gemm_nt, gemm_tn, go_parallel, multiversion, simd,
+    add_into, axpy, gemm_nn, gemm_nn_sum, gemm_nt, gemm_tn, go_parallel, multiversion, simd,
     softmax_rows, softmax_rows_backward,
 };
 use super::sta_scale;
@@ -518,6 +518,24 @@ fn prefix_bwd_bh(
         add_into(&mut g.ds[t * nds..(t + 1) * nds], &dst);
         add_into(&mut de[..nds], &dst);
     }
+    // dC as [M, T·ds]; dE of the unclamped lags accumulates as [N, lags·ds].
+    let rcu = rc.min(tl);
+    let mut dcp = vec![0.0f32; tl * mds];
+    for t in 0..tl {
+        for mm in 0..m {
+            dcp[mm * tl * ds + t * ds..][..ds].copy_from_slice(&dc[t * mds + mm * ds..][..ds]);
+        }
+    }
+    // E as [lags·ds, N] (rows indexed like the dC rows) for dA, as [N, lags·ds] for dE.
+    let mut ept = vec![0.0f32; rcu * ds * n];
+    for j in 0..rcu {
+        for nn in 0..n {
+            for c in 0..ds {
+                ept[(j * ds + c) * n + nn] = x.e[j * nds + nn * ds + c];
+            }
+        }
+    }
+    let mut dep = vec![0.0f32; n * rcu * ds];
     // dP_τ = Σ_{t=τ}^{min(T−1, τ+k)} dC_t (suffix sliding sum, f64).
     let mut dpsum = vec![0.0f64; mds];
     let (mut dp, mut da) = (vec![0.0f32; mds], vec![0.0f32; mn]);
@@ -557,11 +575,15 @@ fn prefix_bwd_bh(
         da.fill(0.0);
         gemm_nt(&mut da, &dp, s_tau, m, n, ds, 1.0);
         gemm_tn(&mut g.ds[tau * nds..(tau + 1) * nds], a_tau, &dp, m, n, ds);
-        // Lag term A_τ E_j feeds C_{τ+j}: dA_τ += dC_{τ+j} E_jᵀ, dE_j += A_τᵀ dC_{τ+j}.
-        for j in 0..rc.min(tl - tau) {
-            let dct = &dc[(tau + j) * mds..(tau + j + 1) * mds];
-            gemm_nt(&mut da, dct, &x.e[j * nds..(j + 1) * nds], m, n, ds, 1.0);
-            gemm_tn(&mut de[j * nds..(j + 1) * nds], a_tau, dct, m, n, ds);
+        // Lag term A_τ E_j feeds C_{τ+j}: dA_τ += Σ_j dC_{τ+j} E_jᵀ, dE_j += A_τᵀ dC_{τ+j}.
+        // In the [M, T·ds] / [N, lags·ds] layouts the sum over j is one long dot per entry.
+        let w = rcu.min(tl - tau) * ds;
+        for mm in 0..m {
+            let dcr = &dcp[mm * tl * ds + tau * ds..][..w];
+            gemm_nn(&mut da[mm * n..(mm + 1) * n], dcr, &ept[..w * n], 1, w, n);
+            for nn in 0..n {
+                axpy(&mut dep[nn * rcu * ds..][..w], a_tau[mm * n + nn], dcr);
+            }
         }
         if shared && tau + rc < tl {
             for (o, &v) in dcs.iter_mut().zip(&dcsum) {
@@ -588,6 +610,11 @@ fn prefix_bwd_bh(
             n,
             dk,
         );
+    }
+    for j in 0..rcu {
+        for nn in 0..n {
+            add_into(&mut de[j * nds + nn * ds..][..ds], &dep[nn * rcu * ds + j * ds..][..ds]);
+        }
     }
 }
 }

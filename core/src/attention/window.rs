@@ -10,6 +10,7 @@
 
 use super::fast::{self, gemm_segs, softmax_scaled, Seg};
 use super::kernels::{axpy, dot, go_parallel, simd};
+use crate::ops::fastmath::exp_f32;
 use crate::Tensor;
 use rayon::prelude::*;
 
@@ -80,15 +81,18 @@ fn attend<'a>(
                 bm = bm.max(sc[j]);
             }
             if bm > mx {
-                let f = (mx - bm).exp();
+                let f = exp_f32(mx - bm);
                 l *= f;
                 acc.iter_mut().for_each(|x| *x *= f);
                 mx = bm;
             }
+            // Exponentials in their own pass so they vectorize.
+            for x in sc[..n].iter_mut() {
+                *x = exp_f32(*x - mx);
+            }
             for j in 0..n {
-                let p = (sc[j] - mx).exp();
-                l += p;
-                axpy(acc, p, &vb[j * dv..(j + 1) * dv]);
+                l += sc[j];
+                axpy(acc, sc[j], &vb[j * dv..(j + 1) * dv]);
             }
         }
         let inv = 1.0 / l;
@@ -207,6 +211,7 @@ pub fn window_attention_backward(
         let ob = &out.data()[i * tl * m * dv..(i + 1) * tl * m * dv];
         let gob = &dout.data()[i * tl * m * dv..(i + 1) * tl * m * dv];
         let lb = &lse.data()[i * tl * m..(i + 1) * tl * m];
+        let mut probs = vec![0.0f32; tl * n];
         for t in 0..tl {
             for r in 0..m {
                 let row = t * m + r;
@@ -216,11 +221,20 @@ pub fn window_attention_backward(
                 let dd = dot(doi, &ob[row * dv..(row + 1) * dv]);
                 let l = lb[row];
                 let dqi = &mut gq[row * dk..(row + 1) * dk];
+                // Probabilities of the whole window first (the exponentials vectorize).
+                let key0 = t.saturating_sub(history) * n;
+                let nkeys = (t + 1) * n - key0;
+                for (x, key) in probs[..nkeys].iter_mut().zip(key0..) {
+                    *x = scale * dot(qi, &kb[key * dk..(key + 1) * dk]) - l;
+                }
+                for x in probs[..nkeys].iter_mut() {
+                    *x = exp_f32(*x);
+                }
                 for tau in t.saturating_sub(history)..=t {
                     for j in 0..n {
                         let key = tau * n + j;
                         let kj = &kb[key * dk..(key + 1) * dk];
-                        let p = (scale * dot(qi, kj) - l).exp();
+                        let p = probs[key - key0];
                         axpy(&mut gv[key * dv..(key + 1) * dv], p, doi);
                         let dp = dot(doi, &vb[key * dv..(key + 1) * dv]);
                         let dsc = p * (dp - dd) * scale;
