@@ -5,10 +5,12 @@ mod bench_attention;
 mod bench_matmul;
 mod bench_policy;
 mod bench_rollout;
+mod bench_train;
 mod cmd_collect;
 mod cmd_dataset;
 mod cmd_demo;
 mod cmd_eval;
+mod cmd_inspect;
 mod cmd_train;
 mod plot;
 mod pyenv;
@@ -41,6 +43,8 @@ enum Cmd {
     Collect(cmd_collect::Args),
     /// Evaluate a policy checkpoint by rollouts.
     Eval(cmd_eval::Args),
+    /// Parameter counts per module (one architecture or all six) next to the paper's sizes.
+    Inspect(cmd_inspect::Args),
     /// Demonstration datasets.
     Dataset {
         #[command(subcommand)]
@@ -59,6 +63,11 @@ enum BenchCmd {
     Rollout(bench_rollout::Args),
     /// Policy step latency per arch: crosta (cached/exact) vs the PyTorch twin.
     Policy(bench_policy::Args),
+    /// Training step time per arch (forward + backward + AdamW), crosta vs the PyTorch twin.
+    Train(bench_train::Args),
+    /// One crosta row of `bench train` (run as a child process by it).
+    #[command(hide = true)]
+    TrainOne(bench_train::OneArgs),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -68,16 +77,32 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             BenchCmd::Attention(a) => bench_attention::run(&a),
             BenchCmd::Rollout(a) => bench_rollout::run(a),
             BenchCmd::Policy(a) => bench_policy::run(a),
+            BenchCmd::Train(a) => bench_train::run(a),
+            BenchCmd::TrainOne(a) => bench_train::run_one(a),
         },
         Cmd::Dataset { what } => cmd_dataset::run(&what),
         Cmd::Train(args) => cmd_train::run(&args),
         Cmd::Demo(args) => cmd_demo::run(&args),
         Cmd::Collect(a) => cmd_collect::run(a),
         Cmd::Eval(a) => cmd_eval::run(a),
+        Cmd::Inspect(a) => cmd_inspect::run(&a),
+    }
+}
+
+/// Keeps freed tensor buffers in the process instead of returning them to the kernel: glibc
+/// serves large blocks with fresh `mmap`s by default, so every training step re-faulted and
+/// re-zeroed its activations (15× more page faults, ≈ 10% of a training step's time).
+fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator thresholds; called before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
     }
 }
 
 fn main() -> ExitCode {
+    tune_allocator();
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
