@@ -22,6 +22,7 @@ CLI (used by the Rust tests and ``crosta bench policy``)::
 
     torch_twin.py run --ckpt F --inputs IN.safetensors --out OUT.safetensors [--mode seq,cached,window]
     torch_twin.py bench --ckpt F [--ckpt G …] --batches 1,64 [--threads 2] [--budget 0.5]
+    torch_twin.py bench-train --ckpt F [--inputs BATCH.safetensors] [--threads 2] [--budget 3]
 
 Inputs tensors: ``proprio`` f32 [B,T,P], ``extero`` f32 [B,T,E] (if E > 0), ``rgb.<cam>`` u8
 [B,T,H,W,3], ``extero_present`` u8 [B,T] (optional, default all 1). Output: ``actions`` [B,T,A] (first mode)
@@ -641,6 +642,86 @@ def cmd_bench(args):
     sys.stdout.write("\n")
 
 
+def _peak_rss_mb():
+    """Peak RSS of this process in MiB: VmHWM of /proc/self/status, else ru_maxrss."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    try:
+        import resource
+
+        kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+        return kb / 1024.0
+    except (ImportError, OSError):
+        return None
+
+
+def _train_batch(model, path, b, t, g):
+    """The batch of ``crosta bench train-one --save-batch`` (if ``path``), else random inputs
+    of shape [b,t,…] with every row supervised and all exteroception present."""
+    spec = model.spec
+    if path:
+        from safetensors.torch import load_file
+
+        x = load_file(path)
+        p = x["proprio"].float()
+        e = x["extero"].float() if "extero" in x else None
+        present = x["extero_present"].bool()
+        return p, e, [x[f"rgb.{c['name']}"] for c in spec["cameras"]], present, x["targets"].float(), x["row_mask"].float()
+    p = torch.randn(b, t, spec["proprio_dim"], generator=g)
+    e = torch.randn(b, t, spec["extero_dim"], generator=g) if spec["extero_dim"] > 0 else None
+    rgb = [
+        torch.randint(0, 256, (b, t, c["height"], c["width"], 3), generator=g, dtype=torch.uint8)
+        for c in spec["cameras"]
+    ]
+    present = torch.ones(b, t, dtype=torch.bool)
+    y = 0.5 * torch.randn(b, t, spec["action_dim"], generator=g)
+    return p, e, rgb, present, y, torch.ones(b, t)
+
+
+def cmd_bench_train(args):
+    """One training-step timing row (forward, masked MSE, backward, clip 1.0, AdamW) as JSON."""
+    torch.set_num_threads(args.threads)
+    model = load(args.ckpt).train()
+    g = torch.Generator().manual_seed(0)
+    p, e, rgb, present, y, mask = _train_batch(model, args.inputs, args.batch, args.window, g)
+    # Trainer defaults of crosta: AdamW lr 8e-5, PyTorch betas/eps, weight decay 0.01, clip 1.0.
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    a = y.shape[-1]
+    denom = a * max(float(mask.sum()), 1.0)
+    w = mask.unsqueeze(-1)
+    first = []  # loss of the first step, on stderr to cross-check crosta on the same batch
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        pred = model.forward_sequence(p, e, rgb, present)
+        # crosta's mse_masked: squared error summed over supervised rows / (A * rows).
+        loss = ((pred - y) ** 2 * w).sum() / denom
+        if not first:
+            first.append(float(loss.detach()))
+        loss.backward()
+        if args.clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
+        opt.step()
+
+    for _ in range(args.warmup):
+        step()
+    ms = _median_ms(step, args.budget, max(args.min_reps, 1), args.max_reps)
+    print(f"first step loss {first[0]}", file=sys.stderr)
+    row = {
+        "arch": model.cfg["arch"],
+        "config": args.label,
+        "impl": "torch",
+        "median_ms": ms,
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+    print(json.dumps(row), flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -658,9 +739,23 @@ def main(argv=None):
     bp.add_argument("--budget", type=float, default=0.5, help="seconds per measurement")
     bp.add_argument("--min-reps", type=int, default=3)
     bp.add_argument("--max-reps", type=int, default=200)
+    tp = sub.add_parser("bench-train", help="training step time of one checkpoint, one JSON row")
+    tp.add_argument("--ckpt", required=True)
+    tp.add_argument("--inputs", default="", help="batch file of crosta bench train-one (default: random)")
+    tp.add_argument("--label", default="", help="config label of the row")
+    tp.add_argument("--batch", type=int, default=16, help="windows per random batch")
+    tp.add_argument("--window", type=int, default=16, help="steps per window of a random batch")
+    tp.add_argument("--threads", type=int, default=2)
+    tp.add_argument("--budget", type=float, default=3.0, help="seconds of timed steps")
+    tp.add_argument("--min-reps", type=int, default=3)
+    tp.add_argument("--max-reps", type=int, default=500)
+    tp.add_argument("--warmup", type=int, default=1)
+    tp.add_argument("--lr", type=float, default=8e-5)
+    tp.add_argument("--weight-decay", type=float, default=0.01)
+    tp.add_argument("--clip", type=float, default=1.0, help="max global grad norm (0: off)")
     a = ap.parse_args(argv)
     torch.manual_seed(0)
-    {"run": cmd_run, "bench": cmd_bench}[a.cmd](a)
+    {"run": cmd_run, "bench": cmd_bench, "bench-train": cmd_bench_train}[a.cmd](a)
 
 
 if __name__ == "__main__":
