@@ -23,11 +23,12 @@ done
 
 PY="${CROSTA_PYTHON:-python3}"
 # Pins: DESIGN.md §7 (mplib 0.1.1 needs numpy<2).
-PINS=("mani-skill==3.0.1" "numpy<2" "safetensors" "torch")
+# h5py: `crosta dataset import-maniskill` (also a mani-skill dependency; pinned here explicitly).
+PINS=("mani-skill==3.0.1" "numpy<2" "safetensors" "torch" "h5py")
 STAMP="$VENV/.crosta-setup-stamp"
 WANT="pins=${PINS[*]}"
 
-if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$WANT" ] && "$VENV/bin/python" -c "import torch, safetensors" 2>/dev/null; then
+if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$WANT" ] && "$VENV/bin/python" -c "import torch, safetensors, h5py" 2>/dev/null; then
   echo "setup-maniskill: venv at $VENV is up to date"
 else
   if [ ! -x "$VENV/bin/python" ]; then

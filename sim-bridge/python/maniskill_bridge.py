@@ -75,6 +75,7 @@ class Bridge:
         )
         if max_episode_steps:
             kwargs["max_episode_steps"] = int(max_episode_steps)
+        self.env_id = env_id
         self.env = gym.make(env_id, **kwargs)
         u = self.env.unwrapped
         self.control_hz = float(u.control_freq)
@@ -166,3 +167,88 @@ class Bridge:
 
     def close(self):
         self.env.close()
+
+
+# --- ManiSkill trajectory files (HDF5 + JSON sidecar) -------------------------------------
+
+
+def _sidecar(h5_path):
+    import json
+
+    base = h5_path[: -len(".h5")] if h5_path.endswith(".h5") else h5_path
+    path = base + ".json"
+    if not os.path.isfile(path):
+        raise FileNotFoundError(
+            "%s has no JSON sidecar (expected %s, written next to it by ManiSkill)" % (h5_path, path)
+        )
+    with open(path) as f:
+        return json.load(f)
+
+
+def h5_info(h5_path):
+    """(env_id, control_mode, max_episode_steps or 0, episode count) of a trajectory file."""
+    meta = _sidecar(h5_path)
+    info = meta.get("env_info", {})
+    kwargs = info.get("env_kwargs", {})
+    episodes = meta.get("episodes", [])
+    mode = kwargs.get("control_mode") or (episodes[0].get("control_mode") if episodes else None)
+    return (
+        str(info["env_id"]),
+        str(mode),
+        int(info.get("max_episode_steps") or kwargs.get("max_episode_steps") or 0),
+        len(episodes),
+    )
+
+
+def _batch(x):
+    """Adds a batch dim of 1 to every array of a nested dict."""
+    import numpy as np
+
+    if hasattr(x, "keys"):
+        return {k: _batch(x[k]) for k in x.keys()}
+    return np.asarray(x)[None]
+
+
+def import_episode(bridge, h5_path, index):
+    """Episode `index` of a trajectory file as (seed, success, obs[T, P+E], actions[T, A]):
+    the env is reset with the episode's seed (scene randomization, e.g. PegInsertionSide's peg
+    size) and set to each recorded env state, so observations follow our layout whatever
+    obs_mode the file was recorded with."""
+    import h5py
+    import numpy as np
+
+    meta = _sidecar(h5_path)
+    ep = meta["episodes"][index]
+    seed = ep.get("episode_seed", ep.get("reset_kwargs", {}).get("seed", 0))
+    if isinstance(seed, list):
+        seed = seed[0]
+    u = bridge.env.unwrapped
+    with h5py.File(h5_path, "r") as f:
+        key = "traj_%d" % ep["episode_id"]
+        if key not in f:
+            raise KeyError("%s has no group %s (episode %d of its JSON)" % (h5_path, key, index))
+        g = f[key]
+        actions = np.asarray(g["actions"], dtype=np.float32)
+        if actions.ndim != 2 or actions.shape[1] != bridge.action_dim:
+            raise ValueError(
+                "%s/%s: actions have shape %s, expected [T, %d]"
+                % (h5_path, key, actions.shape, bridge.action_dim)
+            )
+        if "env_states" not in g:
+            raise KeyError("%s/%s has no env_states (record with RecordEpisode's default record_env_state=True)" % (h5_path, key))
+
+        def load(x):
+            return {k: load(x[k]) for k in x.keys()} if hasattr(x, "keys") else np.asarray(x)
+
+        states = load(g["env_states"])
+        success = bool(np.asarray(g["success"])[-1]) if "success" in g else bool(ep.get("success", False))
+    bridge.env.reset(seed=int(seed))
+
+    def at(x, t):
+        return {k: at(v, t) for k, v in x.items()} if isinstance(x, dict) else x[t]
+
+    obs = []
+    for t in range(actions.shape[0]):
+        u.set_state_dict(_batch(at(states, t)))
+        obs.append(bridge.flatten(u.get_obs()))
+    return int(seed), success, np.ascontiguousarray(np.stack(obs)), np.ascontiguousarray(actions)

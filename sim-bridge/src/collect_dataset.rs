@@ -38,6 +38,9 @@ pub struct CollectOptions {
     pub resume: bool,
     /// Worker threads (1 = collect on the calling thread).
     pub threads: usize,
+    /// Override of the task's step limit (ManiSkill tasks default to a longer limit than the
+    /// registered one, see `crate::maniskill::collect`; embedded tasks use it as given).
+    pub max_episode_steps: Option<usize>,
 }
 
 impl Default for CollectOptions {
@@ -51,6 +54,7 @@ impl Default for CollectOptions {
             episodes_per_shard: 50,
             resume: false,
             threads: 2,
+            max_episode_steps: None,
         }
     }
 }
@@ -66,7 +70,7 @@ pub fn expert_id(kind: TaskKind) -> &'static str {
 /// The manifest's `collection` object for these settings (everything that determines the
 /// episodes; the episode count is not part of it, so a resumed run may extend a dataset).
 pub fn collection_settings(env_id: &str, expert: &str, o: &CollectOptions) -> serde_json::Value {
-    serde_json::json!({
+    let mut v = serde_json::json!({
         "env": env_id,
         "expert": expert,
         "seed": o.seed,
@@ -74,7 +78,12 @@ pub fn collection_settings(env_id: &str, expert: &str, o: &CollectOptions) -> se
         "perturb": o.perturb,
         "camera": o.camera,
         "image_size": o.image_size,
-    })
+    });
+    // Only when set, so datasets collected before the option existed still resume.
+    if let Some(m) = o.max_episode_steps {
+        v["max_episode_steps"] = m.into();
+    }
+    v
 }
 
 /// Converts a collected episode (clean bools → u8, windows → (start, len)).
@@ -123,52 +132,20 @@ pub fn collect_to_dataset(
     out_dir: &Path,
     progress: &mut dyn FnMut(usize, usize),
 ) -> BridgeResult<DatasetStats> {
+    #[cfg(feature = "maniskill")]
+    if let Some(ms) = env_id.strip_prefix(crate::maniskill::TASK_PREFIX) {
+        return crate::maniskill::collect::collect_to_dataset(ms, opts, out_dir, progress);
+    }
     let kind = task_kind(env_id)?;
     opts.perturb.validate()?;
-    if opts.episodes_per_shard == 0 {
-        return Err(invalid("episodes_per_shard must be at least 1".into()));
-    }
     let env_opts = EnvOptions {
         camera: opts.camera,
         image_size: opts.image_size,
-        max_episode_steps: None,
+        max_episode_steps: opts.max_episode_steps,
     };
     let spec = make_env(env_id, &env_opts)?.spec().clone();
     let expert = expert_id(kind);
-    let settings = collection_settings(env_id, expert, opts);
-    let has_manifest = Manifest::path_in(out_dir).exists();
-    if has_manifest && !opts.resume {
-        return Err(invalid(format!(
-            "{} already holds a dataset; resume it (crosta collect --resume) or choose another directory",
-            out_dir.display()
-        )));
-    }
-    let mut writer = if opts.resume && has_manifest {
-        let m = Manifest::load(out_dir)?;
-        // Compare as stored: JSON text parsing may move floats by an ulp.
-        let text = serde_json::to_string(&settings).expect("settings serialize");
-        let stored: serde_json::Value = serde_json::from_str(&text).expect("settings parse");
-        if m.collection != stored {
-            return Err(invalid(format!(
-                "cannot resume {}: it was collected with settings {} but this run asks for {}",
-                out_dir.display(),
-                m.collection,
-                settings
-            )));
-        }
-        let w = DatasetWriter::resume(out_dir)?;
-        let diff = w.spec().incompatibilities(&spec);
-        if !diff.is_empty() {
-            return Err(invalid(format!(
-                "cannot resume {}: spec differs: {}",
-                out_dir.display(),
-                diff.join("; ")
-            )));
-        }
-        w
-    } else {
-        DatasetWriter::create(out_dir, &spec, settings, opts.episodes_per_shard)?
-    };
+    let mut writer = open_writer(env_id, expert, &spec, opts, out_dir)?;
     let start = writer.next_episode();
     progress(start.min(opts.episodes), opts.episodes);
     if start < opts.episodes {
@@ -194,6 +171,54 @@ pub fn collect_to_dataset(
     }
     writer.finish()?;
     Ok(DatasetStats::of(&Dataset::open(out_dir)?))
+}
+
+/// The dataset writer for a collection: a new dataset, or the interrupted one in `out_dir`
+/// when `opts.resume` is set (after checking its settings and spec match this run's).
+pub(crate) fn open_writer(
+    env_id: &str,
+    expert: &str,
+    spec: &crosta_core::EnvSpec,
+    opts: &CollectOptions,
+    out_dir: &Path,
+) -> BridgeResult<DatasetWriter> {
+    if opts.episodes_per_shard == 0 {
+        return Err(invalid("episodes_per_shard must be at least 1".into()));
+    }
+    let settings = collection_settings(env_id, expert, opts);
+    let has_manifest = Manifest::path_in(out_dir).exists();
+    if has_manifest && !opts.resume {
+        return Err(invalid(format!(
+            "{} already holds a dataset; resume it (crosta collect --resume) or choose another directory",
+            out_dir.display()
+        )));
+    }
+    Ok(if opts.resume && has_manifest {
+        let m = Manifest::load(out_dir)?;
+        // Compare as stored: JSON text parsing may move floats by an ulp.
+        let text = serde_json::to_string(&settings).expect("settings serialize");
+        let stored: serde_json::Value = serde_json::from_str(&text).expect("settings parse");
+        if m.collection != stored {
+            return Err(invalid(format!(
+                "cannot resume {}: it was collected with settings {} but this run asks for {}",
+                out_dir.display(),
+                m.collection,
+                settings
+            )));
+        }
+        let w = DatasetWriter::resume(out_dir)?;
+        let diff = w.spec().incompatibilities(spec);
+        if !diff.is_empty() {
+            return Err(invalid(format!(
+                "cannot resume {}: spec differs: {}",
+                out_dir.display(),
+                diff.join("; ")
+            )));
+        }
+        w
+    } else {
+        DatasetWriter::create(out_dir, spec, settings, opts.episodes_per_shard)?
+    })
 }
 
 /// Worker w collects episodes start+w, start+w+W, …; the caller appends them in index order.
@@ -268,6 +293,7 @@ mod tests {
             episodes_per_shard: 2,
             resume: false,
             threads,
+            max_episode_steps: None,
         }
     }
 

@@ -1,4 +1,5 @@
-//! `crosta collect`: expert demonstrations (optionally perturbed) of an embedded task into a
+//! `crosta collect`: expert demonstrations (optionally perturbed) of an embedded or ManiSkill task
+//! (`--env maniskill:StackCube-v1`, needs the `maniskill` feature) into a
 //! dataset directory, with a progress line on stderr and the dataset's statistics at the end.
 
 use anyhow::{bail, Context, Result};
@@ -11,7 +12,8 @@ use std::time::Instant;
 /// Options of `crosta collect`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Task id (see `planar-peg`, `planar-recall`).
+    /// Task id (`planar-peg`, `planar-recall`, or `maniskill:StackCube-v1` /
+    /// `maniskill:PegInsertionSide-v1` with the maniskill feature).
     #[arg(long, default_value = "planar-peg")]
     env: String,
     /// Episodes the dataset should hold (with --resume: in total).
@@ -44,10 +46,18 @@ pub struct Args {
     /// Continue an interrupted collection in DIR (same settings required).
     #[arg(long)]
     resume: bool,
-    /// Collection threads.
+    /// Collection threads (ManiSkill tasks always collect on one).
     #[arg(long, default_value_t = 2, value_name = "N")]
     threads: usize,
+    /// Step limit per episode (ManiSkill default: StackCube 200, others 250, room for recovery).
+    #[arg(long, value_name = "N")]
+    max_steps: Option<usize>,
 }
+
+/// Perturbation window length for ManiSkill tasks when --perturb-steps is not given: the
+/// 3-D arm needs about 10–12 steps to act on a wrong pose (move over, descend, close), so the
+/// embedded tasks' 8..15 would mostly end before the mistake happens.
+const MANISKILL_PERTURB_STEPS: (usize, usize) = (15, 25);
 
 /// Parses `A..B` or `A` for flag `flag` into an inclusive (lo, hi) with lo ≤ hi.
 fn parse_range<T: std::str::FromStr + PartialOrd + Copy>(flag: &str, s: &str) -> Result<(T, T)> {
@@ -82,6 +92,9 @@ fn perturb_config(a: &Args) -> Result<PerturbConfig> {
             a.perturb_prob
         );
     }
+    if a.env.starts_with("maniskill:") {
+        p.len_range = MANISKILL_PERTURB_STEPS;
+    }
     if let Some(s) = &a.perturb_steps {
         p.len_range = parse_range("--perturb-steps", s)?;
         if p.len_range.0 == 0 {
@@ -112,7 +125,11 @@ pub fn run(a: Args) -> Result<()> {
         episodes_per_shard: a.episodes_per_shard,
         resume: a.resume,
         threads: a.threads.max(1),
+        max_episode_steps: a.max_steps,
     };
+    if a.max_steps == Some(0) {
+        bail!("--max-steps: expected at least 1");
+    }
     let t0 = Instant::now();
     let mut first: Option<usize> = None;
     let mut last_print = 0.0f64;

@@ -1,4 +1,6 @@
-//! `crosta dataset …`: inspect demonstration datasets (`crosta dataset stats DIR [--json]`).
+//! `crosta dataset …`: inspect demonstration datasets (`crosta dataset stats DIR [--json]`) and
+//! import ManiSkill trajectory files (`crosta dataset import-maniskill FILE.h5 --out DIR`, with
+//! the `maniskill` feature).
 //! Errors come from `crosta_models` and name the file and what is wrong with it.
 
 use crosta_models::data::{Dataset, DatasetStats};
@@ -16,11 +18,28 @@ pub enum DatasetCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Convert a ManiSkill trajectory file (FILE.h5 + FILE.json, pd_joint_delta_pos actions)
+    /// into a dataset directory (needs a build with --features maniskill).
+    ImportManiskill {
+        /// The .h5 file (its JSON sidecar must sit next to it).
+        file: PathBuf,
+        /// Dataset directory to create.
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// Episodes per shard file.
+        #[arg(long, default_value_t = 50, value_name = "N")]
+        episodes_per_shard: usize,
+    },
 }
 
 /// Runs one `crosta dataset` subcommand.
 pub fn run(cmd: &DatasetCmd) -> anyhow::Result<()> {
     match cmd {
+        DatasetCmd::ImportManiskill {
+            file,
+            out,
+            episodes_per_shard,
+        } => import_maniskill(file, out, *episodes_per_shard),
         DatasetCmd::Stats { dir, json } => {
             let ds = Dataset::open(dir)?;
             let stats = DatasetStats::of(&ds);
@@ -48,4 +67,29 @@ pub fn run(cmd: &DatasetCmd) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+#[cfg(feature = "maniskill")]
+fn import_maniskill(
+    file: &std::path::Path,
+    out: &std::path::Path,
+    episodes_per_shard: usize,
+) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let stats = crosta_sim::maniskill::import::import_h5(file, out, episodes_per_shard)
+        .with_context(|| format!("importing {} into {}", file.display(), out.display()))?;
+    println!("{:<27}{}", "dataset", out.display());
+    println!("{stats}");
+    Ok(())
+}
+
+#[cfg(not(feature = "maniskill"))]
+fn import_maniskill(
+    _file: &std::path::Path,
+    _out: &std::path::Path,
+    _episodes_per_shard: usize,
+) -> anyhow::Result<()> {
+    anyhow::bail!(
+        "import-maniskill needs ManiSkill support: rebuild with `cargo build --release -p crosta-tools --features maniskill`"
+    )
 }

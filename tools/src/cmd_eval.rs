@@ -1,5 +1,6 @@
-//! `crosta eval`: success rate of a policy checkpoint by rollouts on an embedded task, per
-//! evaluation seed, with optional masked inference / shorter history; table and JSON report.
+//! `crosta eval`: success rate of a policy checkpoint by rollouts on an embedded or ManiSkill
+//! task (`--env maniskill:StackCube-v1`, maniskill feature), per evaluation seed, with optional
+//! masked inference / shorter history; table and JSON report.
 
 use anyhow::{bail, Context, Result};
 use crosta_sim::eval::{evaluate, parse_step_mode, EvalOptions};
@@ -25,7 +26,8 @@ pub struct Args {
         value_name = "S,.."
     )]
     seeds: Vec<u64>,
-    /// Override of the task's step limit.
+    /// Override of the task's step limit (ManiSkill tasks default to the limit the policy's
+    /// demonstrations were collected with, e.g. 200 for StackCube, not ManiSkill's 50).
     #[arg(long, value_name = "N")]
     max_steps: Option<usize>,
     /// The paper's masked inference: drop exteroceptive input for runs of up to 15 steps.
@@ -53,11 +55,15 @@ pub fn run(a: Args) -> Result<()> {
     let step_mode = parse_step_mode(&a.step_mode).context("--step-mode")?;
     let policy = crosta_models::load_policy(&a.ckpt)
         .with_context(|| format!("loading checkpoint {}", a.ckpt.display()))?;
+    let trained_limit = policy.spec().max_episode_steps;
+    let max_steps = a.max_steps.or_else(|| {
+        (a.env.starts_with("maniskill:") && trained_limit > 0).then_some(trained_limit)
+    });
     let opts = EvalOptions {
         episodes: a.episodes,
         seeds: a.seeds.clone(),
         num_envs: a.num_envs,
-        max_steps: a.max_steps,
+        max_steps,
         mask_exteroceptive: a.mask_exteroceptive,
         history: a.history,
         step_mode,

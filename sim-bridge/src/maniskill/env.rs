@@ -9,6 +9,7 @@ use crosta_core::EnvSpec;
 use pyo3::buffer::PyBuffer;
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// The control mode the paper's tasks use.
 pub const CONTROL_MODE: &str = "pd_joint_delta_pos";
@@ -28,6 +29,31 @@ pub struct ManiSkillEnv {
     done: bool,
     /// An error from an infallible `reset`, returned by the next `step`.
     pending: Option<String>,
+    /// End the episode (and recreate the env) on a Python error instead of returning it.
+    recover: bool,
+}
+
+/// The seed ManiSkill gets for our reset seed: ManiSkill seeds numpy's legacy RNG, which takes
+/// 32-bit seeds only. Seeds below 2^31 (collections: `--seed S` + episode index) pass
+/// unchanged, so they match ManiSkill's own seeds (trajectory files, its scripts); larger ones
+/// (evaluation seeds start at 2^40) are hashed into [2^31, 2^32), so they stay distinct from
+/// every collection seed.
+pub fn maniskill_seed(seed: u64) -> u64 {
+    const HALF: u64 = 1 << 31;
+    if seed < HALF {
+        seed
+    } else {
+        HALF + crate::rng::SplitMix64::new(seed).next_u64() % HALF
+    }
+}
+
+/// Python errors survived by envs in recovery mode, process-wide.
+static ERRORS_SURVIVED: AtomicUsize = AtomicUsize::new(0);
+
+/// How many Python errors envs in recovery mode ([`ManiSkillEnv::set_recover`]) turned into
+/// failed episodes in this process.
+pub fn python_errors_survived() -> usize {
+    ERRORS_SURVIVED.load(Ordering::Relaxed)
 }
 
 /// Everything the Python side reports about a freshly made env.
@@ -68,7 +94,16 @@ impl ManiSkillEnv {
             extero_layout: made.extero_layout,
             done: true,
             pending: None,
+            recover: false,
         })
+    }
+
+    /// Recovery mode (the registry's envs have it on): a Python exception in `step` (or in the
+    /// `reset` before it) is printed to stderr with its traceback, counted
+    /// ([`python_errors_survived`]), the Python env is recreated and the step returns a
+    /// terminated, unsuccessful episode, so a rollout records the failure and continues.
+    pub fn set_recover(&mut self, on: bool) {
+        self.recover = on;
     }
 
     /// Rebuilds the Python env (after an exception left it in an unknown state); call `reset` next.
@@ -85,6 +120,16 @@ impl ManiSkillEnv {
         self.done = true;
         self.pending = None;
         Ok(())
+    }
+
+    /// The Python `Bridge` object (experts attach to its env).
+    pub(crate) fn py_bridge(&self) -> &Py<PyAny> {
+        &self.bridge
+    }
+
+    /// The venv this env was made from.
+    pub(crate) fn venv(&self) -> &VenvInfo {
+        &self.venv
     }
 
     /// The ManiSkill env id.
@@ -105,6 +150,7 @@ impl ManiSkillEnv {
     /// `reset` that reports Python errors instead of deferring them to the next `step`.
     pub fn try_reset(&mut self, seed: u64) -> Result<Observation> {
         self.pending = None;
+        let seed = maniskill_seed(seed);
         let flat = with_python(|py| -> Result<Vec<f32>> {
             let out = self
                 .bridge
@@ -119,6 +165,7 @@ impl ManiSkillEnv {
     }
 
     /// Steps with raw float32 bytes, no validation (tests inject malformed actions with it).
+    #[cfg(test)]
     pub(crate) fn step_bytes(&mut self, bytes: &[u8]) -> Result<StepResult> {
         self.step_with(bytes.len(), |buf| buf.copy_from_slice(bytes))
     }
@@ -210,6 +257,36 @@ impl Env for ManiSkillEnv {
     }
 
     fn step(&mut self, action: &[f32]) -> Result<StepResult> {
+        let r = self.step_checked(action);
+        match r {
+            Err(SimError::External(msg)) if self.recover => {
+                eprintln!(
+                    "\nManiSkill {}: a Python error ended the episode (recreating the env): {msg}",
+                    self.env_id
+                );
+                ERRORS_SURVIVED.fetch_add(1, Ordering::Relaxed);
+                self.recreate()?;
+                Ok(StepResult {
+                    obs: Observation {
+                        proprio: vec![0.0; self.spec.proprio_dim],
+                        extero: vec![0.0; self.spec.extero_dim],
+                        rgb: vec![],
+                    },
+                    reward: 0.0,
+                    terminated: true,
+                    truncated: false,
+                    success: false,
+                    info: StepInfo::default(),
+                })
+            }
+            r => r,
+        }
+    }
+}
+
+impl ManiSkillEnv {
+    /// `step` without recovery: validation, then the Python call.
+    fn step_checked(&mut self, action: &[f32]) -> Result<StepResult> {
         if let Some(msg) = self.pending.take() {
             return Err(SimError::External(format!("reset failed earlier: {msg}")));
         }
@@ -243,7 +320,7 @@ impl Drop for ManiSkillEnv {
 }
 
 /// Copies a contiguous float32 numpy array into a `Vec` (the one copy).
-fn to_vec(py: Python<'_>, obj: &Bound<'_, PyAny>) -> Result<Vec<f32>> {
+pub(super) fn to_vec(py: Python<'_>, obj: &Bound<'_, PyAny>) -> Result<Vec<f32>> {
     PyBuffer::<f32>::get(obj)
         .and_then(|b| b.to_vec(py))
         .map_err(|e| py_error(py, "reading a ManiSkill observation buffer", &e))

@@ -1,5 +1,6 @@
 //! ManiSkill 3 tasks embedded through pyo3 (feature `maniskill`): venv discovery, the embedded
-//! interpreter, and `ManiSkillEnv` (state observations, `pd_joint_delta_pos`, physx_cpu).
+//! interpreter, `ManiSkillEnv` (state observations, `pd_joint_delta_pos`, physx_cpu), and
+//! privileged experts with perturbed demonstrations (`collect`).
 //!
 //! Python: the binary links whichever libpython pyo3 was built against and loads whatever the
 //! dynamic linker finds at run time (there is no rpath); at start-up the bridge removes every
@@ -20,14 +21,16 @@
 //! copied once into a `Vec<f32>` through the buffer protocol; actions are written once into a
 //! Python `bytes`.
 
+pub mod collect;
 mod env;
+pub mod import;
 mod python;
 mod venv;
 
 #[cfg(test)]
 mod tests;
 
-pub use env::{Layout, ManiSkillEnv, CONTROL_MODE};
+pub use env::{maniskill_seed, python_errors_survived, Layout, ManiSkillEnv, CONTROL_MODE};
 pub use venv::{inspect_venv, venv_dir, venv_from_env, VenvInfo, VENV_ENV_VAR};
 
 use crate::env::Env;
@@ -45,12 +48,15 @@ pub const PAPER_TASKS: [&str; 4] = [
     "UnitreeG1TransportBox-v1",
 ];
 
-/// A ManiSkill env for registry options (state observations only, no cameras yet).
+/// A ManiSkill env for registry options (state observations only, no cameras yet), in
+/// recovery mode: a Python error ends the episode as a failure and the env is recreated.
 pub fn make_maniskill(env_id: &str, opts: &EnvOptions) -> Result<Box<dyn Env>> {
     if opts.camera {
         return Err(SimError::InvalidOption(
             "ManiSkill camera observations are not supported yet (state observations only)".into(),
         ));
     }
-    Ok(Box::new(ManiSkillEnv::new(env_id, opts.max_episode_steps)?))
+    let mut env = ManiSkillEnv::new(env_id, opts.max_episode_steps)?;
+    env.set_recover(true);
+    Ok(Box::new(env))
 }

@@ -10,6 +10,12 @@ use pyo3::types::PyModule;
 /// Source of the Python half of the bridge.
 const BRIDGE_SRC: &str = include_str!("../../python/maniskill_bridge.py");
 
+/// Source of the Python experts (loaded on first use, after the bridge activated the venv).
+const EXPERT_SRC: &str = include_str!("../../python/maniskill_expert.py");
+
+/// The expert module, or why loading it failed.
+static EXPERT: PyOnceLock<Result<Py<PyModule>, String>> = PyOnceLock::new();
+
 /// How many non-empty traceback lines an error keeps.
 const TRACEBACK_LINES: usize = 8;
 
@@ -85,4 +91,27 @@ fn activate(py: Python<'_>, venv: &VenvInfo) -> Result<Py<PyModule>, String> {
         ));
     }
     Ok(module.unbind())
+}
+
+/// The expert module (`maniskill_expert.py`), loaded once; `venv` activates the bridge first.
+pub fn expert_module<'py>(
+    py: Python<'py>,
+    venv: &VenvInfo,
+) -> Result<Bound<'py, PyModule>, SimError> {
+    bridge(py, venv)?;
+    let module = EXPERT.get_or_init(py, || {
+        let code = std::ffi::CString::new(EXPERT_SRC).map_err(|e| e.to_string())?;
+        PyModule::from_code(
+            py,
+            &code,
+            c"maniskill_expert.py",
+            c"crosta_maniskill_expert",
+        )
+        .map(|m| m.unbind())
+        .map_err(|e| py_error(py, "loading the expert module", &e).to_string())
+    });
+    match module {
+        Ok(m) => Ok(m.bind(py).clone()),
+        Err(e) => Err(SimError::External(e.clone())),
+    }
 }

@@ -141,6 +141,20 @@ fn maniskill_python_exceptions_are_errors_and_env_recreates() {
 }
 
 #[test]
+fn maniskill_seeds_fit_32_bits_and_keep_small_seeds() {
+    for s in [0u64, 1, 12345, (1 << 31) - 1] {
+        assert_eq!(maniskill_seed(s), s);
+    }
+    let eval: Vec<u64> = (0..100).map(|j| maniskill_seed((1 << 40) + j)).collect();
+    assert!(eval.iter().all(|&s| ((1 << 31)..(1 << 32)).contains(&s)));
+    let mut uniq = eval.clone();
+    uniq.sort();
+    uniq.dedup();
+    assert_eq!(uniq.len(), eval.len());
+    assert_eq!(maniskill_seed(u64::MAX), maniskill_seed(u64::MAX));
+}
+
+#[test]
 fn maniskill_missing_venv_is_a_one_line_error() {
     let dir = Path::new("/nonexistent/crosta-venv");
     assert_eq!(
@@ -199,4 +213,216 @@ fn maniskill_bench_stackcube_steps_per_second() {
         steps as f64 / secs,
         seed
     );
+}
+
+/// Makes the next `step` of `env`'s Python bridge raise (once: a recreated env is clean).
+fn inject_step_error(env: &ManiSkillEnv) {
+    use pyo3::prelude::*;
+    super::python::with_python(|py| {
+        let code = c"def inject(b):\n    def step(a):\n        raise RuntimeError('injected failure')\n    b.step = step\n";
+        let m = pyo3::types::PyModule::from_code(py, code, c"inject.py", c"crosta_inject").unwrap();
+        m.getattr("inject")
+            .unwrap()
+            .call1((env.py_bridge().bind(py),))
+            .unwrap();
+    });
+}
+
+#[test]
+fn maniskill_python_error_in_recovery_mode_ends_the_episode_and_continues() {
+    let Some(venv) = venv_or_skip("maniskill_python_error_in_recovery_mode") else {
+        return;
+    };
+    let mut env = ManiSkillEnv::with_venv(venv, "StackCube-v1", None).unwrap();
+    env.set_recover(true);
+    env.try_reset(0).unwrap();
+    env.step(&[0.0; 8]).unwrap();
+    let before = python_errors_survived();
+    inject_step_error(&env);
+    let r = env
+        .step(&[0.0; 8])
+        .expect("recovery mode turns the error into a failed episode");
+    assert!(r.terminated && !r.success);
+    assert_eq!(python_errors_survived(), before + 1);
+    // The env was recreated: the next episode runs normally.
+    env.reset(1);
+    let r = env.step(&[0.0; 8]).unwrap();
+    assert_eq!(r.info.elapsed_steps, 1);
+}
+
+#[test]
+fn maniskill_expert_collection_training_and_evaluation() {
+    use crate::collect_dataset::CollectOptions;
+    use crate::eval::{evaluate, EvalOptions};
+    use crate::perturb::PerturbConfig;
+    use crosta_models::data::Dataset;
+    use crosta_models::train::{TrainConfig, Trainer};
+    use crosta_models::{build_policy, Arch, ModelConfig};
+    let Some(venv) = venv_or_skip("maniskill_expert_collection_training_and_evaluation") else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let opts = CollectOptions {
+        episodes: 2,
+        seed: 3,
+        perturb: PerturbConfig {
+            prob: 1.0,
+            len_range: (15, 25),
+            ..PerturbConfig::default()
+        },
+        episodes_per_shard: 1,
+        ..CollectOptions::default()
+    };
+    // A Python error in the first episode: the env is recreated and the episode redone.
+    let mut env = ManiSkillEnv::with_venv(
+        venv,
+        "StackCube-v1",
+        Some(collect::default_collect_steps("StackCube-v1")),
+    )
+    .unwrap();
+    let expert = collect::ManiSkillExpert::new(&env).unwrap();
+    inject_step_error(&env);
+    let original = super::python::with_python(|py| env.py_bridge().bind(py).as_ptr() as usize);
+    let mut calls = vec![];
+    let stats = collect::collect_into(&mut env, expert, &opts, &data, &mut |d, t| {
+        calls.push((d, t))
+    })
+    .expect("collection survives one Python error");
+    assert_eq!(calls.last(), Some(&(2, 2)));
+    let now = super::python::with_python(|py| env.py_bridge().bind(py).as_ptr() as usize);
+    assert_ne!(
+        original, now,
+        "the failing episode recreated the Python env"
+    );
+    assert_eq!(stats.episodes, 2);
+    assert!(stats.perturbed_step_fraction > 0.0);
+    let ds = Dataset::open(&data).unwrap();
+    assert_eq!(ds.spec().task, "maniskill:StackCube-v1");
+    assert_eq!(ds.spec().max_episode_steps, 200);
+    for i in 0..ds.len() {
+        let e = ds.episode(i).unwrap();
+        assert_eq!(e.meta.seed, 3 + i as u64);
+        assert_eq!(e.meta.expert_id, "maniskill-ik-stackcube-v1");
+        assert_eq!(
+            e.meta.perturbations.len(),
+            1,
+            "prob 1: one window per episode"
+        );
+        for (t, &c) in e.clean.iter().enumerate() {
+            let inside = e
+                .meta
+                .perturbations
+                .iter()
+                .any(|&(s, n)| t >= s && t < s + n);
+            assert_eq!(c == 0, inside, "episode {i} step {t}");
+        }
+        assert!(e.action.data().iter().all(|v| (-1.0..=1.0).contains(v)));
+    }
+    // Resuming a finished collection adds nothing.
+    let again = CollectOptions {
+        resume: true,
+        ..opts.clone()
+    };
+    let stats2 = collect_to_dataset_for_test(&data, &again);
+    assert_eq!(stats2.episodes, 2);
+
+    let cfg = TrainConfig {
+        steps: 5,
+        batch: 2,
+        threads: 1,
+        window_len: 8,
+        progress: false,
+        ckpt_every: 5,
+        val_every: 5,
+        log_every: 1,
+        ..TrainConfig::default()
+    };
+    let mcfg = ModelConfig::preset("small", Arch::Sta).unwrap();
+    let policy = build_policy(&mcfg, ds.spec(), 0).unwrap();
+    let run = tmp.path().join("run");
+    let mut trainer = Trainer::new(policy, &ds, cfg, &run).unwrap();
+    let summary = trainer.run(None).unwrap();
+    assert_eq!(summary.steps, 5);
+    assert!(summary.final_loss.is_finite());
+    let eval = EvalOptions {
+        episodes: 2,
+        seeds: vec![0],
+        num_envs: 2,
+        max_steps: Some(10),
+        ..EvalOptions::default()
+    };
+    let report = evaluate(trainer.policy(), "maniskill:StackCube-v1", &eval).unwrap();
+    assert_eq!(report.episodes, 2);
+    assert_eq!(report.env_id, "maniskill:StackCube-v1");
+    // Full-length episodes: a Python error (e.g. a seed ManiSkill rejects) would end one early
+    // (the counter of survived errors is process-wide, so other tests may move it).
+    assert!(
+        report.per_episode.iter().all(|e| e.len == 10 || e.success),
+        "{:?}",
+        report.per_episode
+    );
+}
+
+/// `collect_to_dataset` through the registry route (the `maniskill:` prefix).
+fn collect_to_dataset_for_test(
+    dir: &Path,
+    opts: &crate::collect_dataset::CollectOptions,
+) -> crosta_models::data::DatasetStats {
+    crate::collect_dataset::collect_to_dataset("maniskill:StackCube-v1", opts, dir, &mut |_, _| {})
+        .unwrap()
+}
+
+#[test]
+fn maniskill_import_h5_written_by_record_episode() {
+    use pyo3::prelude::*;
+    let Some(venv) = venv_or_skip("maniskill_import_h5_written_by_record_episode") else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().display().to_string();
+    // A fixture in ManiSkill's own format: the expert under mani_skill's RecordEpisode wrapper.
+    let h5: String = super::python::with_python(|py| {
+        let m = super::python::expert_module(py, &venv).unwrap();
+        m.call_method1("record_h5", ("StackCube-v1", dir, "fixture", 2, 5, 100))
+            .unwrap()
+            .extract()
+            .unwrap()
+    });
+    let info = import::h5_info(Path::new(&h5)).unwrap();
+    assert_eq!(info.env_id, "StackCube-v1");
+    assert_eq!(info.control_mode, "pd_joint_delta_pos");
+    assert_eq!(info.episodes, 2);
+    let out = tmp.path().join("ds");
+    let stats = import::import_h5(Path::new(&h5), &out, 50).unwrap();
+    assert_eq!(stats.episodes, 2);
+    assert_eq!(stats.perturbed_step_fraction, 0.0);
+    let ds = crosta_models::data::Dataset::open(&out).unwrap();
+    assert_eq!(ds.spec().task, "maniskill:StackCube-v1");
+    // The first imported observation is what our env observes after the same seeded reset.
+    let mut env = ManiSkillEnv::with_venv(venv, "StackCube-v1", None).unwrap();
+    for i in 0..2 {
+        let e = ds.episode(i).unwrap();
+        assert_eq!(e.meta.seed, 5 + i as u64);
+        let obs = env.try_reset(e.meta.seed).unwrap();
+        let p = obs.proprio.len();
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-4);
+        assert!(
+            close(&e.proprio.data()[..p], &obs.proprio),
+            "episode {i} proprio"
+        );
+        let x = obs.extero.len();
+        assert!(
+            close(&e.extero.as_ref().unwrap().data()[..x], &obs.extero),
+            "episode {i} extero"
+        );
+    }
+    // Other control modes are refused with the conversion command.
+    let json = h5.replace(".h5", ".json");
+    let text = std::fs::read_to_string(&json).unwrap();
+    std::fs::write(&json, text.replace("pd_joint_delta_pos", "pd_joint_pos")).unwrap();
+    let err = import::import_h5(Path::new(&h5), &tmp.path().join("ds2"), 50)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("replay_trajectory"), "{err}");
 }
