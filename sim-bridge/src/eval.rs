@@ -7,12 +7,14 @@
 //! nor each other (up to 2^24 episodes per seed). The masking schedule is seeded from `s` too,
 //! so a report is reproducible from (checkpoint, env, options).
 
+use crate::env::FailureKind;
 use crate::masking::MaskSchedule;
 use crate::policy_runner::{BridgeError, BridgeResult, PolicyRunner};
 use crate::registry::EnvOptions;
 use crate::vec_env::VecEnv;
 use crosta_models::{Policy, StepMode};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 /// First env seed of evaluation seed 0 (far above any collection seed).
@@ -69,6 +71,10 @@ pub struct EvalEpisode {
     pub len: usize,
     /// Whether it ended in success.
     pub success: bool,
+    /// Whether the policy held the object at any step (partial progress).
+    pub grasped: bool,
+    /// Failure events of the episode (missed grasps, collisions, drops, wrong targets).
+    pub failures: Vec<FailureKind>,
 }
 
 /// Result of [`evaluate`]; `*_us_per_step` are per batch step (all `num_envs` envs once).
@@ -84,6 +90,11 @@ pub struct EvalReport {
     pub per_seed: Vec<(u64, f64)>,
     /// Mean episode length over all episodes.
     pub mean_episode_len: f64,
+    /// Fraction of episodes in which the object was grasped at least once.
+    pub grasp_rate: f64,
+    /// Failure events over all episodes, by kind (`missed_grasp`, `collision`, `dropped`,
+    /// `wrong_target`).
+    pub failure_counts: BTreeMap<String, usize>,
     /// Environment time per batch step (µs).
     pub env_us_per_step: f64,
     /// Policy time per batch step (µs).
@@ -100,6 +111,16 @@ pub struct EvalReport {
     pub history: usize,
     /// Every episode, by seed.
     pub per_episode: Vec<EvalEpisode>,
+}
+
+/// Snake-case name of a failure kind (report keys).
+pub fn failure_name(f: FailureKind) -> &'static str {
+    match f {
+        FailureKind::MissedGrasp => "missed_grasp",
+        FailureKind::Collision => "collision",
+        FailureKind::Dropped => "dropped",
+        FailureKind::WrongTarget => "wrong_target",
+    }
 }
 
 /// Lowercase name of a step mode (`exact`, `cached`).
@@ -186,12 +207,23 @@ pub fn evaluate(policy: &dyn Policy, env_id: &str, opts: &EvalOptions) -> Bridge
             env_seed: e.seed,
             len: e.len,
             success: e.success,
+            grasped: e.grasped,
+            failures: e.failures.clone(),
         }));
     }
     let mean =
         |v: &mut dyn Iterator<Item = f64>, count: usize| v.sum::<f64>() / count.max(1) as f64;
     let steps_f = steps.max(1) as f64;
+    let mut failure_counts = BTreeMap::new();
+    for f in per_episode.iter().flat_map(|e| &e.failures) {
+        *failure_counts
+            .entry(failure_name(*f).to_string())
+            .or_insert(0) += 1;
+    }
     Ok(EvalReport {
+        grasp_rate: per_episode.iter().filter(|e| e.grasped).count() as f64
+            / per_episode.len().max(1) as f64,
+        failure_counts,
         env_id: env_id.to_string(),
         arch: policy.config().arch.name().to_string(),
         success_rate: mean(&mut per_seed.iter().map(|p| p.1), per_seed.len()),

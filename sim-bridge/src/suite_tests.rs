@@ -299,6 +299,8 @@ fn vec_env_batches_and_auto_resets() {
     let seeds: Vec<u64> = stats.episodes.iter().map(|e| e.seed).collect();
     assert_eq!(seeds, (100..107).collect::<Vec<_>>());
     assert!(stats.episodes.iter().all(|e| e.len == 20 && !e.success));
+    // A constant action never reaches the peg: nothing held, nothing to fail at.
+    assert!(stats.episodes.iter().all(|e| !e.grasped && e.failures.is_empty()));
     assert_eq!(calls, 60, "one policy call per step for the whole batch");
     assert!(matches!(v.step(&[0.0; 5]), Err(SimError::BatchSize { .. })));
     // Experts driven through the batch (world views), reset at episode starts.
@@ -320,6 +322,11 @@ fn vec_env_batches_and_auto_resets() {
         obs = r.obs;
     }
     assert!(done.iter().all(|e| e.success), "{done:?}");
+    // Success on recall needs a grasp; the per-episode trackers restart with each episode.
+    assert!(done.iter().all(|e| e.grasped), "{done:?}");
+    assert!(done
+        .iter()
+        .all(|e| !e.failures.contains(&crate::FailureKind::WrongTarget)));
 }
 
 #[test]

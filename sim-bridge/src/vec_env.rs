@@ -1,7 +1,7 @@
 //! `VecEnv`: many environments stepped together with one batched policy call per step;
 //! each auto-resets on done with the next seed of its own sequence (`base + k·B + i`).
 
-use crate::env::{Env, Frames, Observation, WorldView};
+use crate::env::{Env, FailureKind, Frames, Observation, WorldView};
 use crate::error::{Result, SimError};
 use crate::registry::{make_env, EnvOptions};
 use crosta_core::EnvSpec;
@@ -50,6 +50,10 @@ pub struct EpisodeStats {
     pub ret: f32,
     /// Whether it ended in success.
     pub success: bool,
+    /// Whether the gripper held the object at any step.
+    pub grasped: bool,
+    /// Failure events the env reported, in order.
+    pub failures: Vec<FailureKind>,
 }
 
 /// Result of stepping the batch once.
@@ -96,6 +100,8 @@ pub struct VecEnv {
     start: Vec<bool>,
     len: Vec<usize>,
     ret: Vec<f32>,
+    grasped: Vec<bool>,
+    failures: Vec<Vec<FailureKind>>,
 }
 
 impl VecEnv {
@@ -126,6 +132,8 @@ impl VecEnv {
             start: vec![true; n],
             len: vec![0; n],
             ret: vec![0.0; n],
+            grasped: vec![false; n],
+            failures: vec![Vec::new(); n],
         };
         v.reset();
         Ok(v)
@@ -178,6 +186,8 @@ impl VecEnv {
         self.start = vec![true; n];
         self.len = vec![0; n];
         self.ret = vec![0.0; n];
+        self.grasped = vec![false; n];
+        self.failures = vec![Vec::new(); n];
         self.batch_obs()
     }
 
@@ -240,6 +250,8 @@ impl VecEnv {
             let r = self.envs[i].step(&actions[i * a..(i + 1) * a])?;
             self.len[i] += 1;
             self.ret[i] += r.reward;
+            self.grasped[i] |= r.info.holding;
+            self.failures[i].extend_from_slice(&r.info.failures);
             out.reward[i] = r.reward;
             out.terminated[i] = r.terminated;
             out.truncated[i] = r.truncated;
@@ -251,6 +263,8 @@ impl VecEnv {
                     len: self.len[i],
                     ret: self.ret[i],
                     success: r.success,
+                    grasped: std::mem::take(&mut self.grasped[i]),
+                    failures: std::mem::take(&mut self.failures[i]),
                 });
                 self.episode[i] += 1;
                 let s = self.seed_for(i, self.episode[i]);

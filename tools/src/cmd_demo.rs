@@ -211,8 +211,9 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             let env_steps_per_s = rep.num_envs as f64 * 1e6
                 / (rep.env_us_per_step + rep.policy_us_per_step).max(1e-9);
             eprintln!(
-                "   success {:.0}%, mean length {:.0}, policy {:.0} µs / env {:.0} µs per batch step ({:.0} env steps/s)",
+                "   success {:.0}%, object grasped in {:.0}% of episodes, mean length {:.0}, policy {:.0} µs / env {:.0} µs per batch step ({:.0} env steps/s)",
                 100.0 * rep.success_rate,
+                100.0 * rep.grasp_rate,
                 rep.mean_episode_len,
                 rep.policy_us_per_step,
                 rep.env_us_per_step,
@@ -226,6 +227,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                 "train_seconds": train_s, "train_steps_per_s": summary.steps_per_s,
                 "rollout_env_steps_per_s": env_steps_per_s, "policy_us_per_step": rep.policy_us_per_step,
                 "env_us_per_step": rep.env_us_per_step, "num_envs": rep.num_envs,
+                "grasp_rate": rep.grasp_rate, "failure_counts": rep.failure_counts,
             }));
         }
         results.insert(
@@ -318,6 +320,27 @@ fn markdown_report(r: &Value, archs: &[Arch]) -> String {
                 }
             }
             s.push('\n');
+        }
+    }
+    s.push_str("\n## Partial progress (held-out episodes)\n\n| task | arch | object grasped | failure events |\n|---|---|---|---|\n");
+    if let Some(rows) = r["runs"].as_array() {
+        for x in rows {
+            let failures = x["failure_counts"]
+                .as_object()
+                .map(|m| {
+                    m.iter()
+                        .map(|(k, v)| format!("{k} {v}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                })
+                .filter(|f| !f.is_empty())
+                .unwrap_or_else(|| "none".into());
+            s.push_str(&format!(
+                "| {} | {} | {:.0}% | {failures} |\n",
+                x["task"].as_str().unwrap_or(""),
+                x["arch"].as_str().unwrap_or(""),
+                100.0 * x["grasp_rate"].as_f64().unwrap_or(0.0),
+            ));
         }
     }
     s.push_str("\n## Training and rollouts\n\n| task | arch | train steps | final loss | train time (s) | steps/s | rollout env steps/s | policy µs / batch step |\n|---|---|---|---|---|---|---|---|\n");

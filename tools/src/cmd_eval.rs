@@ -86,6 +86,20 @@ pub fn run(a: Args) -> Result<()> {
     }
     println!("{:<10}{:>10}{:>10.3}", "mean", r.episodes, r.success_rate);
     println!("mean episode length {:.1} steps", r.mean_episode_len);
+    let failures: Vec<String> = r
+        .failure_counts
+        .iter()
+        .map(|(k, n)| format!("{k} {n}"))
+        .collect();
+    println!(
+        "object grasped in {:.1}% of episodes; failure events: {}",
+        100.0 * r.grasp_rate,
+        if failures.is_empty() {
+            "none".to_string()
+        } else {
+            failures.join(", ")
+        }
+    );
     println!(
         "per batch step of {} envs: policy {:.0} µs, env {:.0} µs",
         r.num_envs, r.policy_us_per_step, r.env_us_per_step
