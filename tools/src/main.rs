@@ -96,13 +96,15 @@ fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator thresholds; called before any other thread exists.
     unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20); // glibc's maximum
         libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
     }
 }
 
 fn main() -> ExitCode {
     tune_allocator();
+    // Subnormal floats stall SIMD units ~100×; see `flush_denormals_on_this_thread`.
+    crosta_core::threads::init_threads_flushing_denormals();
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
