@@ -35,10 +35,10 @@ pub struct DemoArgs {
     /// Architectures to train (comma-separated): sta, xattn, nohist, sa, tcn, lstm.
     #[arg(long, value_delimiter = ',', default_value = "sta,xattn,nohist")]
     pub archs: Vec<String>,
-    /// Demonstration episodes per task (default 200; 40 with --quick).
+    /// Demonstration episodes per task (default 1000; 200 with --quick).
     #[arg(long)]
     pub episodes: Option<usize>,
-    /// Training steps per (task, arch) (default 500, sized to the 15-minute budget; 80 with --quick).
+    /// Training steps per (task, arch) (default 1100, sized to the 15-minute budget; 200 with --quick).
     #[arg(long)]
     pub steps: Option<usize>,
     /// Evaluation episodes per (task, arch) on held-out seeds (default 100; 20 with --quick).
@@ -63,10 +63,12 @@ struct Budget {
 
 fn budget(a: &DemoArgs) -> Budget {
     // Sized to the budgets on 2 cores (default ≤ 15 min, quick ≤ 3 min) at today's speeds.
+    // Training dominates: inside the demo sta ≈ 9, xattn ≈ 6.6, nohist ≈ 12 steps/s on the
+    // idle 2-core machine ⇒ ≈ 0.69 s per step count over the 2 tasks × 3 archs.
     let (e, s, v) = if a.quick {
-        (40, 80, 20)
+        (200, 200, 20)
     } else {
-        (200, 500, 100)
+        (1000, 1100, 100)
     };
     Budget {
         episodes: a.episodes.unwrap_or(e),
