@@ -300,7 +300,10 @@ fn vec_env_batches_and_auto_resets() {
     assert_eq!(seeds, (100..107).collect::<Vec<_>>());
     assert!(stats.episodes.iter().all(|e| e.len == 20 && !e.success));
     // A constant action never reaches the peg: nothing held, nothing to fail at.
-    assert!(stats.episodes.iter().all(|e| !e.grasped && e.failures.is_empty()));
+    assert!(stats
+        .episodes
+        .iter()
+        .all(|e| !e.grasped && e.failures.is_empty()));
     assert_eq!(calls, 60, "one policy call per step for the whole batch");
     assert!(matches!(v.step(&[0.0; 5]), Err(SimError::BatchSize { .. })));
     // Experts driven through the batch (world views), reset at episode starts.
