@@ -8,10 +8,64 @@ use crosta_core::attention::{
 };
 use crosta_core::Tensor;
 
+/// Head-major copies `[B,H,T,X,d]` of token-major inputs `[B,T,X,H·d]` (the `*_tokens` ops),
+/// kept for the backward pass; `None` entries (STA's lag embeddings) are used as they are.
+struct TokenMajor {
+    heads: usize,
+    head_major: Vec<Option<Tensor>>,
+}
+
+impl TokenMajor {
+    fn new(heads: usize, values: &[&Tensor], split: &[bool]) -> TokenMajor {
+        let head_major = values
+            .iter()
+            .zip(split)
+            .map(|(v, &s)| s.then(|| to_heads(v, heads)))
+            .collect();
+        TokenMajor { heads, head_major }
+    }
+
+    /// Input `i` in the kernels' head-major layout.
+    fn input<'a>(&'a self, inputs: &[&'a Tensor], i: usize) -> &'a Tensor {
+        self.head_major[i].as_ref().unwrap_or(inputs[i])
+    }
+}
+
+/// The kernels' inputs and output gradient in head-major layout, converting when `tm` is set.
+fn kernel_inputs<'a>(
+    tm: &'a Option<TokenMajor>,
+    inputs: &[&'a Tensor],
+    grad_out: &'a Tensor,
+) -> (Vec<&'a Tensor>, std::borrow::Cow<'a, Tensor>) {
+    match tm {
+        None => (inputs.to_vec(), std::borrow::Cow::Borrowed(grad_out)),
+        Some(t) => (
+            (0..inputs.len()).map(|i| t.input(inputs, i)).collect(),
+            std::borrow::Cow::Owned(to_heads(grad_out, t.heads)),
+        ),
+    }
+}
+
+/// Keeps the gradients that are needed, back in token-major layout where the input was split.
+fn input_grads(tm: &Option<TokenMajor>, grads: Vec<Tensor>, needs: &[bool]) -> Vec<Option<Tensor>> {
+    grads
+        .into_iter()
+        .zip(needs)
+        .enumerate()
+        .map(|(i, (g, &n))| {
+            n.then(|| match tm {
+                Some(t) if t.head_major[i].is_some() => from_heads(&g),
+                _ => g,
+            })
+        })
+        .collect()
+}
+
 struct StaBackward {
     history: usize,
     lag_clamp: Option<usize>,
     saved: StaSaved,
+    tokens: Option<TokenMajor>,
 }
 
 impl BackwardOp for StaBackward {
@@ -25,28 +79,28 @@ impl BackwardOp for StaBackward {
         grad_out: &Tensor,
         needs: &[bool],
     ) -> Vec<Option<Tensor>> {
+        let (x, go) = kernel_inputs(&self.tokens, inputs, grad_out);
         let g = sta_backward_clamped(
-            inputs[0],
-            inputs[1],
-            inputs[2],
-            inputs[3],
-            inputs[4],
+            x[0],
+            x[1],
+            x[2],
+            x[3],
+            x[4],
             self.history,
             self.lag_clamp,
             &self.saved,
-            grad_out,
+            &go,
         );
-        [g.dq, g.dk, g.ds, g.de, g.dv]
-            .into_iter()
-            .zip(needs)
-            .map(|(t, &n)| n.then_some(t))
-            .collect()
+        input_grads(&self.tokens, vec![g.dq, g.dk, g.ds, g.de, g.dv], needs)
     }
 }
 
 struct WindowBackward {
     history: usize,
     lse: Tensor,
+    /// The head-major output when the op is token-major (else the node's own output).
+    head_major_out: Option<Tensor>,
+    tokens: Option<TokenMajor>,
 }
 
 impl BackwardOp for WindowBackward {
@@ -60,109 +114,11 @@ impl BackwardOp for WindowBackward {
         grad_out: &Tensor,
         needs: &[bool],
     ) -> Vec<Option<Tensor>> {
-        let (dq, dk, dv) = window_attention_backward(
-            inputs[0],
-            inputs[1],
-            inputs[2],
-            self.history,
-            output,
-            &self.lse,
-            grad_out,
-        );
-        [dq, dk, dv]
-            .into_iter()
-            .zip(needs)
-            .map(|(t, &n)| n.then_some(t))
-            .collect()
-    }
-}
-
-/// Head-major copies of the token-major inputs, kept for the backward pass.
-struct Heads {
-    heads: usize,
-    q: Tensor,
-    k: Tensor,
-    s: Tensor,
-    v: Tensor,
-}
-
-struct StaTokensBackward {
-    history: usize,
-    lag_clamp: Option<usize>,
-    saved: StaSaved,
-    h: Heads,
-}
-
-impl BackwardOp for StaTokensBackward {
-    fn name(&self) -> &'static str {
-        "sta"
-    }
-    fn backward(
-        &self,
-        inputs: &[&Tensor],
-        _output: &Tensor,
-        grad_out: &Tensor,
-        needs: &[bool],
-    ) -> Vec<Option<Tensor>> {
-        let h = &self.h;
-        let g = sta_backward_clamped(
-            &h.q,
-            &h.k,
-            &h.s,
-            inputs[3],
-            &h.v,
-            self.history,
-            self.lag_clamp,
-            &self.saved,
-            &to_heads(grad_out, h.heads),
-        );
-        let (dq, dk, ds, dv) = (
-            from_heads(&g.dq),
-            from_heads(&g.dk),
-            from_heads(&g.ds),
-            from_heads(&g.dv),
-        );
-        [dq, dk, ds, g.de, dv]
-            .into_iter()
-            .zip(needs)
-            .map(|(t, &n)| n.then_some(t))
-            .collect()
-    }
-}
-
-struct WindowTokensBackward {
-    history: usize,
-    lse: Tensor,
-    out: Tensor,
-    h: Heads,
-}
-
-impl BackwardOp for WindowTokensBackward {
-    fn name(&self) -> &'static str {
-        "window_attention"
-    }
-    fn backward(
-        &self,
-        _inputs: &[&Tensor],
-        _output: &Tensor,
-        grad_out: &Tensor,
-        needs: &[bool],
-    ) -> Vec<Option<Tensor>> {
-        let h = &self.h;
-        let (dq, dk, dv) = window_attention_backward(
-            &h.q,
-            &h.k,
-            &h.v,
-            self.history,
-            &self.out,
-            &self.lse,
-            &to_heads(grad_out, h.heads),
-        );
-        [dq, dk, dv]
-            .into_iter()
-            .zip(needs)
-            .map(|(t, &n)| n.then(|| from_heads(&t)))
-            .collect()
+        let (x, go) = kernel_inputs(&self.tokens, inputs, grad_out);
+        let out = self.head_major_out.as_ref().unwrap_or(output);
+        let (dq, dk, dv) =
+            window_attention_backward(x[0], x[1], x[2], self.history, out, &self.lse, &go);
+        input_grads(&self.tokens, vec![dq, dk, dv], needs)
     }
 }
 
@@ -182,29 +138,26 @@ impl Graph {
         history: usize,
         lag_clamp: Option<usize>,
     ) -> Var {
-        let h = Heads {
-            heads,
-            q: to_heads(&self.value(q), heads),
-            k: to_heads(&self.value(k), heads),
-            s: to_heads(&self.value(s), heads),
-            v: to_heads(&self.value(v), heads),
-        };
-        let ev = self.value(e);
         let inputs = [q, k, s, e, v];
+        let values: Vec<_> = inputs.iter().map(|&x| self.value(x)).collect();
+        let refs: Vec<&Tensor> = values.iter().map(|v| &**v).collect();
+        let tm = TokenMajor::new(heads, &refs, &[true, true, true, false, true]);
+        let x: Vec<&Tensor> = (0..5).map(|i| tm.input(&refs, i)).collect();
         if self.is_inference() || !inputs.iter().any(|&x| self.requires_grad(x)) {
-            let out = sta_forward_clamped(&h.q, &h.k, &h.s, &ev, &h.v, history, lag_clamp);
+            let out = sta_forward_clamped(x[0], x[1], x[2], x[3], x[4], history, lag_clamp);
             return self.constant_like(&inputs, from_heads(&out));
         }
         let (out, saved) =
-            sta_forward_train_clamped(&h.q, &h.k, &h.s, &ev, &h.v, history, lag_clamp);
+            sta_forward_train_clamped(x[0], x[1], x[2], x[3], x[4], history, lag_clamp);
+        let out = from_heads(&out);
         self.apply(
             &inputs,
-            from_heads(&out),
-            StaTokensBackward {
+            out,
+            StaBackward {
                 history,
                 lag_clamp,
                 saved,
-                h,
+                tokens: Some(tm),
             },
         )
     }
@@ -219,23 +172,20 @@ impl Graph {
         heads: usize,
         history: usize,
     ) -> Var {
-        let h = Heads {
-            heads,
-            q: to_heads(&self.value(q), heads),
-            k: to_heads(&self.value(k), heads),
-            s: Tensor::zeros(&[0]),
-            v: to_heads(&self.value(v), heads),
-        };
-        let (out, lse) = window_attention_forward(&h.q, &h.k, &h.v, history);
+        let values = [self.value(q), self.value(k), self.value(v)];
+        let refs: Vec<&Tensor> = values.iter().map(|v| &**v).collect();
+        let tm = TokenMajor::new(heads, &refs, &[true; 3]);
+        let x: Vec<&Tensor> = (0..3).map(|i| tm.input(&refs, i)).collect();
+        let (out, lse) = window_attention_forward(x[0], x[1], x[2], history);
         let tokens = from_heads(&out);
         self.apply(
             &[q, k, v],
             tokens,
-            WindowTokensBackward {
+            WindowBackward {
                 history,
                 lse,
-                out,
-                h,
+                head_major_out: Some(out),
+                tokens: Some(tm),
             },
         )
     }
@@ -280,6 +230,7 @@ impl Graph {
                 history,
                 lag_clamp,
                 saved,
+                tokens: None,
             },
         )
     }
@@ -305,7 +256,16 @@ impl Graph {
     fn window_attention(&self, q: Var, k: Var, v: Var, history: usize) -> Var {
         let (out, lse) =
             window_attention_forward(&self.value(q), &self.value(k), &self.value(v), history);
-        self.apply(&[q, k, v], out, WindowBackward { history, lse })
+        self.apply(
+            &[q, k, v],
+            out,
+            WindowBackward {
+                history,
+                lse,
+                head_major_out: None,
+                tokens: None,
+            },
+        )
     }
 
     /// Records a value computed from `inputs` without a backward rule (no gradient wanted).

@@ -1011,21 +1011,32 @@ mod tests {
                 let o = sta_naive_f64(&d, &x[0], &x[1], &x[2], &x[3], &x[4], Some(k), r, k);
                 o.iter().zip(&w64).map(|(a, b)| a * b).sum()
             };
-            for inp in 0..5 {
-                for j in 0..x64[inp].len() {
-                    let orig = x64[inp][j];
-                    x64[inp][j] = orig + 1e-5;
-                    let lp = loss(&x64);
-                    x64[inp][j] = orig - 1e-5;
-                    let lm = loss(&x64);
-                    x64[inp][j] = orig;
-                    let num = (lp - lm) / 2e-5;
-                    let a = an[inp].data()[j] as f64;
-                    assert!(
-                        (a - num).abs() <= 1e-4 + 1e-3 * num.abs(),
-                        "input {inp} elem {j}: analytic {a} numeric {num} (k {k}, R {r})"
-                    );
-                }
+            assert_matches_central_differences(&an, &mut x64, loss, &format!("k {k}, R {r}"));
+        }
+    }
+
+    /// Every element of the analytic gradients `an` equals the central difference (step 1e-5)
+    /// of `loss` over the f64 inputs `x64`.
+    fn assert_matches_central_differences(
+        an: &[&Tensor],
+        x64: &mut [Vec<f64>],
+        loss: impl Fn(&[Vec<f64>]) -> f64,
+        case: &str,
+    ) {
+        for inp in 0..x64.len() {
+            for j in 0..x64[inp].len() {
+                let orig = x64[inp][j];
+                x64[inp][j] = orig + 1e-5;
+                let lp = loss(x64);
+                x64[inp][j] = orig - 1e-5;
+                let lm = loss(x64);
+                x64[inp][j] = orig;
+                let num = (lp - lm) / 2e-5;
+                let a = an[inp].data()[j] as f64;
+                assert!(
+                    (a - num).abs() <= 1e-4 + 1e-3 * num.abs(),
+                    "input {inp} elem {j}: analytic {a} numeric {num} ({case})"
+                );
             }
         }
     }
@@ -1065,22 +1076,7 @@ mod tests {
                 let o = sta_naive_f64(&d, &x[0], &x[1], &x[2], &x[3], &x[4], Some(k), k, k);
                 o.iter().zip(&w64).map(|(a, b)| a * b).sum()
             };
-            for inp in 0..5 {
-                for j in 0..x64[inp].len() {
-                    let orig = x64[inp][j];
-                    x64[inp][j] = orig + 1e-5;
-                    let lp = loss(&x64);
-                    x64[inp][j] = orig - 1e-5;
-                    let lm = loss(&x64);
-                    x64[inp][j] = orig;
-                    let num = (lp - lm) / 2e-5;
-                    let a = an[inp].data()[j] as f64;
-                    assert!(
-                        (a - num).abs() <= 1e-4 + 1e-3 * num.abs(),
-                        "input {inp} elem {j}: analytic {a} numeric {num} (k {k})"
-                    );
-                }
-            }
+            assert_matches_central_differences(&an, &mut x64, loss, &format!("k {k}"));
         }
     }
 }
