@@ -4,6 +4,9 @@
 #
 #   tools/setup-maniskill.sh [--venv DIR] [--cpu-render]
 #
+# --cpu-render also installs a software-Vulkan runtime for camera observations into a private
+# prefix ($CROSTA_CPU_RENDER_PREFIX, default `maniskill-cpu-render` next to the venv).
+#
 # Location: --venv DIR, else $CROSTA_VENV, else $HOME/.cache/crosta/maniskill-venv.
 # The interpreter that creates the venv is $CROSTA_PYTHON, else `python3` on PATH; the same one
 # must be used to build the pyo3 bridge (see README).
@@ -16,7 +19,7 @@ while [ $# -gt 0 ]; do
   case "$1" in
     --venv) VENV="$2"; shift 2 ;;
     --cpu-render) CPU_RENDER=1; shift ;;
-    -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
     *) echo "setup-maniskill.sh: unknown argument '$1' (expected --venv DIR or --cpu-render)" >&2; exit 2 ;;
   esac
 done
@@ -122,8 +125,83 @@ else
   echo "$VK_WANT" > "$VKDIR/.stamp"
 fi
 
+# --- --cpu-render: software Vulkan for camera observations (DESIGN.md §7) ---------------------
+# Camera rendering on CPU needs a lavapipe with VK_KHR_external_semaphore_fd: Mesa from Debian's
+# trixie-backports, which needs trixie's glibc. Everything goes into a private prefix
+# ($CROSTA_CPU_RENDER_PREFIX, default: maniskill-cpu-render next to the venv) with `apt-get
+# download` + `dpkg -x` and a private apt sources list and state dir (the system's apt config,
+# packages and libraries are untouched). Processes that render are started through the prefix's
+# dynamic loader:
+#   $PREFIX/usr/lib/x86_64-linux-gnu/ld-linux-x86-64.so.2 --library-path $PREFIX/usr/lib/x86_64-linux-gnu PROGRAM ARGS
+# with VK_ICD_FILENAMES=$PREFIX/lvp_icd.json; crosta does that itself (it re-executes itself
+# that way when a ManiSkill env with cameras is requested).
 if [ "$CPU_RENDER" = 1 ]; then
-  echo "setup-maniskill: --cpu-render is not implemented yet (see issue: ManiSkill bridge)" >&2
-  exit 3
+  PREFIX="${CROSTA_CPU_RENDER_PREFIX:-$(dirname "$VENV")/maniskill-cpu-render}"
+  RENDER_PKGS=(mesa-vulkan-drivers/trixie-backports libllvm19 libc6 libstdc++6 libgcc-s1 libelf1t64
+    libdrm2 libdrm-amdgpu1 libdisplay-info2 libpng16-16t64 libzstd1 libwayland-client0 libx11-xcb1
+    libxcb1 libxcb-dri3-0 libxcb-present0 libxcb-randr0 libxcb-shm0 libxcb-sync1 libxcb-xfixes0
+    libxshmfence1 libexpat1 zlib1g libvulkan1 libffi8 libedit2 libxml2 libtinfo6 libbsd0 libmd0
+    libxau6 libxdmcp6 libx11-6 liblzma5 libicu76)
+  RENDER_WANT="cpu-render-v1 ${RENDER_PKGS[*]}"
+  LIBDIR="$PREFIX/usr/lib/x86_64-linux-gnu"
+  LOADER="$LIBDIR/ld-linux-x86-64.so.2"
+
+  # Creates StackCube-v1 with rgb observations under the prefix's loader; checks the images.
+  render_smoke_test() {
+    VK_ICD_FILENAMES="$PREFIX/lvp_icd.json" "$LOADER" --library-path "$LIBDIR" "$VENV/bin/python" - <<'PY'
+import gymnasium as gym, mani_skill.envs, numpy as np
+e = gym.make("StackCube-v1", obs_mode="rgb", control_mode="pd_joint_delta_pos",
+             sim_backend="physx_cpu", render_backend="cpu")
+obs, _ = e.reset(seed=0)
+obs, *_ = e.step(e.action_space.sample())
+for name, cam in sorted(obs["sensor_data"].items()):
+    img = np.asarray(cam["rgb"])
+    assert img.dtype == np.uint8 and img.ndim == 4 and img.shape[-1] == 3, (name, img.shape)
+    assert img.std() > 1.0, "camera %s rendered a constant image" % name
+    print("setup-maniskill: camera %s renders %s" % (name, "x".join(map(str, img.shape[1:]))))
+e.close()
+PY
+  }
+
+  if [ -f "$PREFIX/.stamp" ] && [ "$(cat "$PREFIX/.stamp")" = "$RENDER_WANT" ] && [ -x "$LOADER" ]; then
+    echo "setup-maniskill: CPU-render runtime at $PREFIX is up to date"
+  else
+    T0=$(date +%s)
+    echo "setup-maniskill: installing the CPU-render runtime (trixie-backports lavapipe + trixie glibc, ~64 MB) into $PREFIX"
+    rm -rf "$PREFIX"
+    APT="$PREFIX/.apt"
+    mkdir -p "$APT/state/lists/partial" "$APT/cache/archives/partial" "$APT/deb" "$APT/parts"
+    : > "$APT/status"
+    KEY=/usr/share/keyrings/debian-archive-keyring.gpg
+    [ -f "$KEY" ] || { echo "setup-maniskill: $KEY missing (install debian-archive-keyring)" >&2; exit 6; }
+    for suite in trixie trixie-updates trixie-backports; do
+      echo "deb [signed-by=$KEY] http://deb.debian.org/debian $suite main"
+    done > "$APT/sources.list"
+    OPTS=(-o "Dir::State=$APT/state" -o "Dir::State::status=$APT/status" -o "Dir::Cache=$APT/cache"
+          -o "Dir::Etc::SourceList=$APT/sources.list" -o "Dir::Etc::SourceParts=$APT/parts"
+          -o "Dir::Etc::Preferences=$APT/parts/none" -o "Dir::Etc::PreferencesParts=$APT/parts"
+          -o "APT::Architecture=amd64" -o "APT::Architectures=amd64" -o "APT::Sandbox::User=root")
+    apt-get "${OPTS[@]}" update -qq
+    (cd "$APT/deb" && apt-get "${OPTS[@]}" download -qq "${RENDER_PKGS[@]}")
+    for deb in "$APT/deb"/*.deb; do dpkg -x "$deb" "$PREFIX"; done
+    [ -x "$LOADER" ] || { echo "setup-maniskill: $LOADER missing after extracting libc6" >&2; exit 6; }
+    LVP="$LIBDIR/libvulkan_lvp.so"
+    [ -f "$LVP" ] || { echo "setup-maniskill: $LVP missing after extracting mesa-vulkan-drivers" >&2; exit 6; }
+    # Every library lavapipe needs must resolve inside the prefix (or to the system's).
+    if "$LOADER" --library-path "$LIBDIR" --list "$LVP" | grep -q "not found"; then
+      echo "setup-maniskill: lavapipe has unresolved libraries:" >&2
+      "$LOADER" --library-path "$LIBDIR" --list "$LVP" | grep "not found" >&2
+      exit 6
+    fi
+    # The ICD file with its library_path made absolute.
+    printf '{"file_format_version": "1.0.1", "ICD": {"library_path": "%s", "api_version": "1.4.0"}}\n' "$LVP" > "$PREFIX/lvp_icd.json"
+    rm -rf "$APT"
+    if ! render_smoke_test; then
+      echo "setup-maniskill: StackCube-v1 with rgb observations fails under $PREFIX; see DESIGN.md §7" >&2
+      exit 6
+    fi
+    echo "$RENDER_WANT" > "$PREFIX/.stamp"
+    echo "setup-maniskill: CPU-render runtime ready in $(( $(date +%s) - T0 )) s"
+  fi
 fi
 echo "setup-maniskill: ok ($VENV)"

@@ -1,14 +1,20 @@
 #!/usr/bin/env bash
 # The project's test command (README): makes sure the ManiSkill/PyTorch virtualenv exists
-# (tools/setup-maniskill.sh, idempotent: a no-op when it is already set up), then runs the
-# workspace tests — which include the PyTorch-twin equality tests — and the real-ManiSkill tests.
+# (tools/setup-maniskill.sh, idempotent: a no-op when it is already set up) together with the
+# CPU-render runtime for camera observations (--cpu-render: ~70 s and 64 MB the first time),
+# then runs the workspace tests — which include the PyTorch-twin equality tests — and the
+# real-ManiSkill tests. If only the --cpu-render part fails (e.g. no Debian archive reachable),
+# the venv is still set up and the camera test skips itself, saying why.
 # Set CROSTA_SKIP_VENV_SETUP=1 to run only the Rust tests on a machine without network access
 # (the Python-backed tests then skip themselves and say so).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV="${CROSTA_VENV:-$HOME/.cache/crosta/maniskill-venv}"
 if [ "${CROSTA_SKIP_VENV_SETUP:-0}" != "1" ]; then
-  tools/setup-maniskill.sh
+  if ! tools/setup-maniskill.sh --cpu-render; then
+    echo "test.sh: tools/setup-maniskill.sh --cpu-render failed; setting up without camera rendering" >&2
+    tools/setup-maniskill.sh
+  fi
 fi
 cargo test --workspace
 if [ -x "$VENV/bin/python" ]; then

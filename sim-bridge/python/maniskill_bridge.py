@@ -3,6 +3,9 @@
 `activate_venv` makes the venv's packages (and the private Vulkan driver) visible to whatever
 libpython the binary loaded; `Bridge` wraps one env and flattens its `state_dict` observations
 and Dict actions in sorted key order (see sim-bridge/src/maniskill/mod.rs for the layout).
+With cameras (`image_size` given) the env uses obs_mode "rgb+state_dict": the same state layout
+plus every camera's RGB image, resized by ManiSkill to image_size x image_size; the images
+cross as one uint8 array, cameras in sorted name order, each [H, W, 3] row-major.
 """
 
 import ctypes
@@ -14,6 +17,11 @@ import sys
 def activate_venv(site_packages, vulkan_dir):
     """Put `site_packages` first on sys.path (dropping other site dirs) and, when the venv
     has a private lavapipe (tools/setup-maniskill.sh), point the Vulkan loader at it."""
+    import warnings
+
+    # crosta flushes subnormals to zero (MXCSR FTZ/DAZ) on its threads; numpy notices at import
+    # and warns that the smallest subnormal is zero. Expected here, so not shown.
+    warnings.filterwarnings("ignore", message="The value of the smallest subnormal")
     kept = [p for p in sys.path if "site-packages" not in p and "dist-packages" not in p]
     sys.path[:] = kept
     site.addsitedir(site_packages)
@@ -59,14 +67,15 @@ def _flat_np(v):
 
 
 class Bridge:
-    """One ManiSkill env (num_envs = 1, physx_cpu, render_backend cpu, state_dict obs)."""
+    """One ManiSkill env (num_envs = 1, physx_cpu, render_backend cpu, state_dict obs, plus
+    RGB cameras of image_size x image_size pixels when image_size is given)."""
 
-    def __init__(self, env_id, control_mode, max_episode_steps):
+    def __init__(self, env_id, control_mode, max_episode_steps, image_size=None):
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers the tasks)
 
         kwargs = dict(
-            obs_mode="state_dict",
+            obs_mode="rgb+state_dict" if image_size else "state_dict",
             control_mode=control_mode,
             sim_backend="physx_cpu",
             render_backend="cpu",
@@ -75,6 +84,8 @@ class Bridge:
         )
         if max_episode_steps:
             kwargs["max_episode_steps"] = int(max_episode_steps)
+        if image_size:
+            kwargs["sensor_configs"] = dict(width=int(image_size), height=int(image_size))
         self.env_id = env_id
         self.env = gym.make(env_id, **kwargs)
         u = self.env.unwrapped
@@ -98,6 +109,14 @@ class Bridge:
         )
         obs, _ = self.env.reset(seed=0)
         self.proprio_layout, self.extero_layout = self._layout(obs)
+        # Cameras as (name, height, width), sorted by name; empty without image_size.
+        self.camera_names = sorted(obs.get("sensor_data", {}).keys()) if image_size else []
+        self.cameras = []
+        for name in self.camera_names:
+            img = self._rgb(obs, name)
+            if img.ndim != 3 or img.shape[2] != 3:
+                raise ValueError("camera %s of %s gives rgb of shape %s, expected [H, W, 3]" % (name, env_id, img.shape))
+            self.cameras.append((name, int(img.shape[0]), int(img.shape[1])))
 
     def _find_max_steps(self, env_id):
         w = self.env
@@ -131,13 +150,36 @@ class Bridge:
         parts = [_flat_np(v) for _, v in proprio + extero]
         return np.ascontiguousarray(np.concatenate(parts) if parts else np.zeros(0, np.float32))
 
+    @staticmethod
+    def _rgb(obs, name):
+        """Camera `name`'s image of env 0 as a uint8 numpy array [H, W, 3]."""
+        import numpy as np
+
+        v = obs["sensor_data"][name]["rgb"]
+        if hasattr(v, "detach"):
+            v = v.detach().cpu().numpy()
+        a = np.asarray(v)
+        if a.ndim == 4:
+            a = a[0]
+        return a.astype(np.uint8, copy=False)
+
+    def images(self, obs):
+        """Every camera's image concatenated (sorted names) as one contiguous uint8 array;
+        None without cameras."""
+        import numpy as np
+
+        if not self.cameras:
+            return None
+        return np.ascontiguousarray(np.concatenate([self._rgb(obs, n).reshape(-1) for n in self.camera_names]))
+
     def reset(self, seed):
+        """(state float32 array, images uint8 array or None)."""
         obs, _ = self.env.reset(seed=int(seed))
-        return self.flatten(obs)
+        return self.flatten(obs), self.images(obs)
 
     def step(self, action_bytes):
         """Step with float32 bytes; returns (obs, reward, terminated, truncated, success,
-        elapsed_steps, holding)."""
+        elapsed_steps, holding, images or None)."""
         import numpy as np
         import torch
 
@@ -163,6 +205,7 @@ class Bridge:
             success,
             elapsed,
             holding,
+            self.images(obs),
         )
 
     def close(self):

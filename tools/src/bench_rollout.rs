@@ -2,6 +2,8 @@
 //! policy and by freshly initialised STA policies (small / paper presets), policy vs sim time,
 //! for one or several batch sizes (`--num-envs 1,8`: B envs in one process, one batched policy
 //! call per step). Works for embedded and ManiSkill tasks (`--env maniskill:StackCube-v1`).
+//! Reports wall time and process CPU time (all threads) of policy vs env steps; the CPU ratio
+//! does not move when other processes share the cores.
 
 use anyhow::{bail, Context, Result};
 use crosta_models::{build_policy, Arch, ModelConfig, StepMode};
@@ -40,6 +42,12 @@ pub struct Args {
     /// tasks: 400, 200, 60, divided by B for B > 1, at least 20).
     #[arg(long, value_name = "N")]
     steps: Option<usize>,
+    /// Threads for the STA policies' steps: 0 = the global pool (RAYON_NUM_THREADS), N > 0 =
+    /// a pool of N (1: a sequential policy step). On a 2-core machine shared with other work
+    /// the small config at B ≤ 8 was sometimes faster with 1 (fork-join waits for a
+    /// descheduled worker), within the noise after the packed step kernels.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    policy_threads: usize,
     /// Step mode of the STA policies: exact or cached.
     #[arg(long, default_value = "cached", value_name = "MODE")]
     step_mode: String,
@@ -56,30 +64,65 @@ struct Row {
     camera: bool,
     num_envs: usize,
     step_mode: String,
+    /// Threads of the policy step (0: the global pool).
+    policy_threads: usize,
     batch_steps: usize,
     env_steps_per_s: f64,
     policy_us_per_step: f64,
     env_us_per_step: f64,
     policy_share: f64,
+    /// CPU time of the whole process (all threads) during policy steps, per batch step.
+    policy_cpu_us_per_step: f64,
+    /// CPU time of the whole process during env steps, per batch step.
+    env_cpu_us_per_step: f64,
 }
 
-/// Steps `venv` `steps` times with `act`; returns (policy seconds, env seconds).
+/// CPU seconds used so far by every thread of this process (0 where unsupported). Unlike wall
+/// time it does not grow when other processes take the cores, so on a shared machine the CPU
+/// ratio policy / env is the steadier figure.
+fn process_cpu_seconds() -> f64 {
+    #[cfg(target_os = "linux")]
+    {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: clock_gettime writes one timespec through a valid pointer.
+        if unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) } == 0 {
+            return ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9;
+        }
+    }
+    0.0
+}
+
+/// Wall and process-CPU seconds spent in policy and in env steps.
+#[derive(Default)]
+struct Times {
+    policy: f64,
+    env: f64,
+    policy_cpu: f64,
+    env_cpu: f64,
+}
+
+/// Steps `venv` `steps` times with `act`.
 fn drive(
     venv: &mut VecEnv,
     steps: usize,
     act: &mut dyn FnMut(&crosta_sim::BatchObs) -> Result<Vec<f32>>,
-) -> Result<(f64, f64)> {
+) -> Result<Times> {
     let mut obs = venv.reset();
-    let (mut tp, mut te) = (0.0, 0.0);
+    let mut t = Times::default();
     for _ in 0..steps {
-        let t0 = Instant::now();
+        let (t0, c0) = (Instant::now(), process_cpu_seconds());
         let a = act(&obs)?;
-        let t1 = Instant::now();
+        let (t1, c1) = (Instant::now(), process_cpu_seconds());
         obs = venv.step(&a)?.obs;
-        te += t1.elapsed().as_secs_f64();
-        tp += (t1 - t0).as_secs_f64();
+        t.env += t1.elapsed().as_secs_f64();
+        t.env_cpu += process_cpu_seconds() - c1;
+        t.policy += (t1 - t0).as_secs_f64();
+        t.policy_cpu += c1 - c0;
     }
-    Ok((tp, te))
+    Ok(t)
 }
 
 /// Runs `crosta bench rollout`.
@@ -93,12 +136,34 @@ pub fn run(a: Args) -> Result<()> {
         image_size: a.image_size,
         max_episode_steps: None,
     };
-    let mut rows = vec![];
-    println!(
-        "{:<11}{:>5}{:>14}{:>16}{:>14}{:>9}",
-        "policy", "B", "env steps/s", "policy µs/step", "env µs/step", "policy%"
-    );
+    let mut rows: Vec<Row> = vec![];
+    // The header comes after the first measurement: making a ManiSkill env with cameras may
+    // re-run the process under the CPU-render runtime, which would print it twice.
+    let header = || {
+        println!(
+            "{:<11}{:>5}{:>14}{:>16}{:>14}{:>12}{:>16}",
+            "policy",
+            "B",
+            "env steps/s",
+            "policy µs/step",
+            "env µs/step",
+            "policy/sim",
+            "CPU policy/sim"
+        )
+    };
     let maniskill = a.env.starts_with("maniskill:");
+    let policy_threads = a.policy_threads;
+    // A dedicated pool (its workers flush subnormals like the global one); kernels called
+    // inside a pool's worker run sequentially, so 1 thread means a sequential policy step.
+    let pool = (policy_threads > 0)
+        .then(|| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(policy_threads)
+                .start_handler(|_| crosta_core::threads::flush_denormals_on_this_thread())
+                .build()
+        })
+        .transpose()
+        .context("--policy-threads: cannot start the policy thread pool")?;
     // Default batch steps per policy (ManiSkill steps cost milliseconds, embedded ones µs).
     let default_steps = |policy: &str, b: usize| -> usize {
         let base = match (maniskill, policy) {
@@ -117,15 +182,28 @@ pub fn run(a: Args) -> Result<()> {
     };
     for &num_envs in &a.num_envs {
         for name in &a.policy {
-            let row = measure(&a, &opts, mode, name, num_envs, &default_steps)?;
+            let row = measure(
+                &a,
+                &opts,
+                mode,
+                name,
+                num_envs,
+                &default_steps,
+                pool.as_ref(),
+            )?;
+            if rows.is_empty() {
+                header();
+            }
+            let ratio = |p: f64, e: f64| p / e.max(1e-12);
             println!(
-                "{:<11}{:>5}{:>14.0}{:>16.1}{:>14.1}{:>8.1}%",
+                "{:<11}{:>5}{:>14.0}{:>16.1}{:>14.1}{:>12.3}{:>16.3}",
                 row.policy,
                 row.num_envs,
                 row.env_steps_per_s,
                 row.policy_us_per_step,
                 row.env_us_per_step,
-                100.0 * row.policy_share
+                ratio(row.policy_us_per_step, row.env_us_per_step),
+                ratio(row.policy_cpu_us_per_step, row.env_cpu_us_per_step)
             );
             rows.push(row);
         }
@@ -145,19 +223,19 @@ fn measure(
     name: &str,
     num_envs: usize,
     default_steps: &dyn Fn(&str, usize) -> usize,
+    pool: Option<&rayon::ThreadPool>,
 ) -> Result<Row> {
     let mut venv =
         VecEnv::make(&a.env, opts, num_envs, 0).with_context(|| format!("--env {}", a.env))?;
     let spec = venv.spec().clone();
-    let (tp, te, steps) = match name {
+    let (t, steps) = match name {
         "random" => {
             let steps = a.steps.unwrap_or_else(|| default_steps("random", num_envs));
             let mut rng = SplitMix64::new(7);
             let n = num_envs * spec.action_dim;
             let mut act =
                 |_: &crosta_sim::BatchObs| Ok((0..n).map(|_| rng.range(-1.0, 1.0)).collect());
-            let (tp, te) = drive(&mut venv, steps, &mut act)?;
-            (tp, te, steps)
+            (drive(&mut venv, steps, &mut act)?, steps)
         }
         "sta-small" | "sta-paper" => {
             let preset = name.trim_start_matches("sta-");
@@ -170,14 +248,17 @@ fn measure(
                 mode,
                 MaskSchedule::none(num_envs),
             )?;
-            let mut act = |o: &crosta_sim::BatchObs| Ok(runner.act(o)?);
-            let (tp, te) = drive(&mut venv, steps, &mut act)?;
-            (tp, te, steps)
+            let mut act = |o: &crosta_sim::BatchObs| match pool {
+                Some(p) => Ok(p.install(|| runner.act(o))?),
+                None => Ok(runner.act(o)?),
+            };
+            (drive(&mut venv, steps, &mut act)?, steps)
         }
         other => {
             bail!("--policy: unknown policy '{other}', expected random, sta-small or sta-paper")
         }
     };
+    let (tp, te) = (t.policy, t.env);
     let total = (tp + te).max(1e-12);
     Ok(Row {
         env: a.env.clone(),
@@ -190,10 +271,13 @@ fn measure(
             mode
         })
         .to_string(),
+        policy_threads: pool.map_or(0, |p| p.current_num_threads()),
         batch_steps: steps,
         env_steps_per_s: (steps * num_envs) as f64 / total,
         policy_us_per_step: tp * 1e6 / steps.max(1) as f64,
         env_us_per_step: te * 1e6 / steps.max(1) as f64,
         policy_share: tp / total,
+        policy_cpu_us_per_step: t.policy_cpu * 1e6 / steps.max(1) as f64,
+        env_cpu_us_per_step: t.env_cpu * 1e6 / steps.max(1) as f64,
     })
 }

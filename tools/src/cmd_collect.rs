@@ -22,9 +22,11 @@ pub struct Args {
     /// Dataset directory to create (or continue with --resume).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// Probability that an episode's expert view is perturbed.
-    #[arg(long, default_value_t = 0.5, value_name = "P")]
-    perturb_prob: f64,
+    /// Probability that an episode's expert view is perturbed (default 0.5 for the embedded
+    /// tasks, 0.8 for ManiSkill tasks: at 0.5 fewer than half of their episodes recover from
+    /// an induced failure, some perturbed windows end before the expert acts on them).
+    #[arg(long, value_name = "P")]
+    perturb_prob: Option<f64>,
     /// Perturbation window length in steps, `A..B` inclusive (or one number).
     #[arg(long, value_name = "A..B")]
     perturb_steps: Option<String>,
@@ -34,7 +36,9 @@ pub struct Args {
     /// Base seed: episode i uses seed S + i.
     #[arg(long, default_value_t = 0, value_name = "S")]
     seed: u64,
-    /// Record the top-down RGB camera.
+    /// Record RGB cameras: the embedded tasks' top-down camera, or every camera of a
+    /// ManiSkill task (on CPU this needs `tools/setup-maniskill.sh --cpu-render`; crosta then
+    /// re-runs itself under that runtime).
     #[arg(long)]
     camera: bool,
     /// Camera image side in pixels.
@@ -59,6 +63,13 @@ pub struct Args {
 /// embedded tasks' 8..15 would mostly end before the mistake happens.
 const MANISKILL_PERTURB_STEPS: (usize, usize) = (15, 25);
 
+/// Default --perturb-prob for the embedded tasks.
+const EMBEDDED_PERTURB_PROB: f64 = 0.5;
+
+/// Default --perturb-prob for ManiSkill tasks: measured recovery-episode fraction at 0.5 was
+/// below the 50% floor (not every perturbed window makes the expert fail), at 0.8 above it.
+const MANISKILL_PERTURB_PROB: f64 = 0.8;
+
 /// Parses `A..B` or `A` for flag `flag` into an inclusive (lo, hi) with lo ≤ hi.
 fn parse_range<T: std::str::FromStr + PartialOrd + Copy>(flag: &str, s: &str) -> Result<(T, T)> {
     let parse = |x: &str| {
@@ -82,17 +93,20 @@ fn parse_range<T: std::str::FromStr + PartialOrd + Copy>(flag: &str, s: &str) ->
 
 /// Builds the perturbation config from the flags.
 fn perturb_config(a: &Args) -> Result<PerturbConfig> {
+    let maniskill = a.env.starts_with("maniskill:");
+    let prob = a.perturb_prob.unwrap_or(if maniskill {
+        MANISKILL_PERTURB_PROB
+    } else {
+        EMBEDDED_PERTURB_PROB
+    });
+    if !(0.0..=1.0).contains(&prob) {
+        bail!("--perturb-prob: expected a probability in [0, 1], found {prob}");
+    }
     let mut p = PerturbConfig {
-        prob: a.perturb_prob,
+        prob,
         ..PerturbConfig::default()
     };
-    if !(0.0..=1.0).contains(&a.perturb_prob) {
-        bail!(
-            "--perturb-prob: expected a probability in [0, 1], found {}",
-            a.perturb_prob
-        );
-    }
-    if a.env.starts_with("maniskill:") {
+    if maniskill {
         p.len_range = MANISKILL_PERTURB_STEPS;
     }
     if let Some(s) = &a.perturb_steps {

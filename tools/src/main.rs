@@ -103,6 +103,10 @@ fn tune_allocator() {
 
 fn main() -> ExitCode {
     tune_allocator();
+    // ManiSkill cameras on CPU: crosta may re-run itself under the CPU-render runtime
+    // (crosta_sim::maniskill::render) when a ManiSkill env with cameras is requested.
+    #[cfg(feature = "maniskill")]
+    crosta_sim::maniskill::allow_cpu_render_reexec();
     // Subnormal floats stall SIMD units ~100×; see `flush_denormals_on_this_thread`.
     crosta_core::threads::init_threads_flushing_denormals();
     let cli = match Cli::try_parse() {

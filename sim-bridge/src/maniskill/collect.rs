@@ -16,6 +16,7 @@
 //! are recorded per step; `had_recovery` = some failure happened and the episode succeeded.
 //!
 //! ManiSkill calls are serialized process-wide, so collection runs on one env, one thread.
+//! With `camera` every camera of the task is recorded (`rgb.<camera>`, see `ManiSkillEnv::with_cameras`).
 
 use super::env::{to_vec, ManiSkillEnv};
 use super::python::{expert_module, py_error, with_python};
@@ -24,7 +25,7 @@ use crate::collect_dataset::{episode_to_record, open_writer, CollectOptions};
 use crate::env::{Env, FailureKind, Frames};
 use crate::error::{Result, SimError};
 use crate::perturb::{PerturbConfig, PerturbTarget, PerturbTrigger, PerturbWindow};
-use crate::policy_runner::{BridgeError, BridgeResult};
+use crate::policy_runner::BridgeResult;
 use crate::rng::SplitMix64;
 use crosta_models::data::{Dataset, DatasetStats};
 use pyo3::prelude::*;
@@ -288,6 +289,9 @@ pub fn collect_episode(
         }
         ep.proprio.extend_from_slice(&obs.proprio);
         ep.extero.extend_from_slice(&obs.extero);
+        for (frames, (_, img)) in ep.rgb.iter_mut().zip(obs.rgb.iter()) {
+            frames.data.extend_from_slice(img.data());
+        }
         ep.actions.extend_from_slice(&action);
         ep.clean.push(window.is_none());
         let r = env.step(&action)?;
@@ -323,15 +327,14 @@ pub fn collect_to_dataset(
 ) -> BridgeResult<DatasetStats> {
     expert_id(env_id)?;
     opts.perturb.validate()?;
-    if opts.camera {
-        return Err(BridgeError::Sim(SimError::InvalidOption(
-            "ManiSkill collection records state observations only (no --camera yet)".into(),
-        )));
-    }
     let steps = opts
         .max_episode_steps
         .unwrap_or_else(|| default_collect_steps(env_id));
-    let mut env = ManiSkillEnv::new(env_id, Some(steps))?;
+    let mut env = if opts.camera {
+        ManiSkillEnv::with_cameras(env_id, Some(steps), opts.image_size)?
+    } else {
+        ManiSkillEnv::new(env_id, Some(steps))?
+    };
     let expert = ManiSkillExpert::new(&env)?;
     collect_into(&mut env, expert, opts, out_dir, progress)
 }

@@ -1,11 +1,12 @@
-//! `ManiSkillEnv`: one ManiSkill 3 env (physx_cpu, state_dict observations) behind the `Env`
-//! trait; the GIL is held only inside Python calls, observations cross in one copy.
+//! `ManiSkillEnv`: one ManiSkill 3 env (physx_cpu, state_dict observations, optionally RGB
+//! cameras) behind the `Env` trait; the GIL is held only inside Python calls, observations
+//! cross in one copy (state as one float32 array, all cameras' images as one uint8 array).
 
 use super::python::{bridge, py_error, with_python};
 use super::venv::{venv_from_env, VenvInfo};
 use crate::env::{Env, Observation, StepInfo, StepResult};
 use crate::error::{Result, SimError};
-use crosta_core::EnvSpec;
+use crosta_core::{CameraSpec, EnvSpec, TensorU8};
 use pyo3::buffer::PyBuffer;
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
@@ -22,6 +23,8 @@ pub struct ManiSkillEnv {
     venv: VenvInfo,
     env_id: String,
     max_steps_override: Option<usize>,
+    /// Camera image side (cameras on) or None (state observations only).
+    image_size: Option<usize>,
     bridge: Py<PyAny>,
     spec: EnvSpec,
     proprio_layout: Layout,
@@ -78,16 +81,48 @@ impl ManiSkillEnv {
         env_id: &str,
         max_episode_steps: Option<usize>,
     ) -> Result<Self> {
+        Self::with_options(venv, env_id, max_episode_steps, None)
+    }
+
+    /// Creates `env_id` with every camera of the task rendered at `image_size`² pixels
+    /// (`rgb.<camera>` in observations, cameras in sorted name order, e.g. StackCube-v1:
+    /// `base_camera`, `hand_camera`). On CPU this needs the runtime of
+    /// `tools/setup-maniskill.sh --cpu-render` (see `render`: the process may re-execute itself).
+    pub fn with_cameras(
+        env_id: &str,
+        max_episode_steps: Option<usize>,
+        image_size: usize,
+    ) -> Result<Self> {
+        let venv = venv_from_env()?;
+        Self::with_options(venv, env_id, max_episode_steps, Some(image_size))
+    }
+
+    /// Creates `env_id` using an already located venv, with cameras when `image_size` is given.
+    pub fn with_options(
+        venv: VenvInfo,
+        env_id: &str,
+        max_episode_steps: Option<usize>,
+        image_size: Option<usize>,
+    ) -> Result<Self> {
         if max_episode_steps == Some(0) {
             return Err(SimError::InvalidOption(
                 "max_episode_steps must be positive".into(),
             ));
         }
-        let made = make(&venv, env_id, max_episode_steps)?;
+        if let Some(px) = image_size {
+            if !(16..=512).contains(&px) {
+                return Err(SimError::InvalidOption(format!(
+                    "ManiSkill camera image size must be 16..=512 pixels, got {px}"
+                )));
+            }
+            super::render::ensure_camera_rendering(&venv.root)?;
+        }
+        let made = make(&venv, env_id, max_episode_steps, image_size)?;
         Ok(ManiSkillEnv {
             venv,
             env_id: env_id.to_string(),
             max_steps_override: max_episode_steps,
+            image_size,
             bridge: made.bridge,
             spec: made.spec,
             proprio_layout: made.proprio_layout,
@@ -108,7 +143,12 @@ impl ManiSkillEnv {
 
     /// Rebuilds the Python env (after an exception left it in an unknown state); call `reset` next.
     pub fn recreate(&mut self) -> Result<()> {
-        let made = make(&self.venv, &self.env_id, self.max_steps_override)?;
+        let made = make(
+            &self.venv,
+            &self.env_id,
+            self.max_steps_override,
+            self.image_size,
+        )?;
         let old = std::mem::replace(&mut self.bridge, made.bridge);
         with_python(|py| {
             // Best effort: the old env may be what failed.
@@ -151,15 +191,19 @@ impl ManiSkillEnv {
     pub fn try_reset(&mut self, seed: u64) -> Result<Observation> {
         self.pending = None;
         let seed = maniskill_seed(seed);
-        let flat = with_python(|py| -> Result<Vec<f32>> {
+        let (flat, images) = with_python(|py| -> Result<_> {
             let out = self
                 .bridge
                 .bind(py)
                 .call_method1("reset", (seed,))
                 .map_err(|e| py_error(py, "ManiSkill reset", &e))?;
-            to_vec(py, &out)
+            let item = |i| {
+                out.get_item(i)
+                    .map_err(|e| py_error(py, "reading ManiSkill reset result", &e))
+            };
+            Ok((to_vec(py, &item(0)?)?, images_vec(py, &item(1)?)?))
         })?;
-        let obs = self.split(flat)?;
+        let obs = self.split(flat, images)?;
         self.done = false;
         Ok(obs)
     }
@@ -172,7 +216,7 @@ impl ManiSkillEnv {
 
     /// Steps with an action of `len` bytes written by `fill` straight into a Python `bytes`.
     fn step_with(&mut self, len: usize, fill: impl FnOnce(&mut [u8])) -> Result<StepResult> {
-        let (flat, reward, terminated, truncated, success, elapsed, holding) =
+        let (flat, images, reward, terminated, truncated, success, elapsed, holding) =
             with_python(|py| -> Result<_> {
                 let action = PyBytes::new_with(py, len, |buf| {
                     fill(buf);
@@ -186,6 +230,7 @@ impl ManiSkillEnv {
                     .map_err(|e| py_error(py, "ManiSkill step", &e))?;
                 let parsed = (|| -> PyResult<_> {
                     let obs = out.get_item(0)?;
+                    let images = out.get_item(7)?;
                     let rest: (f32, bool, bool, bool, usize, bool) = (
                         out.get_item(1)?.extract()?,
                         out.get_item(2)?.extract()?,
@@ -194,14 +239,15 @@ impl ManiSkillEnv {
                         out.get_item(5)?.extract()?,
                         out.get_item(6)?.extract()?,
                     );
-                    Ok((obs, rest))
+                    Ok((obs, images, rest))
                 })()
                 .map_err(|e| py_error(py, "reading ManiSkill step result", &e))?;
                 let flat = to_vec(py, &parsed.0)?;
-                let (r, te, tr, s, el, h) = parsed.1;
-                Ok((flat, r, te, tr, s, el, h))
+                let images = images_vec(py, &parsed.1)?;
+                let (r, te, tr, s, el, h) = parsed.2;
+                Ok((flat, images, r, te, tr, s, el, h))
             })?;
-        let obs = self.split(flat)?;
+        let obs = self.split(flat, images)?;
         self.done = terminated || truncated;
         Ok(StepResult {
             obs,
@@ -217,8 +263,9 @@ impl ManiSkillEnv {
         })
     }
 
-    /// Splits `[proprio..., extero...]` by the spec's dimensions.
-    fn split(&self, mut flat: Vec<f32>) -> Result<Observation> {
+    /// Splits `[proprio..., extero...]` by the spec's dimensions and the concatenated camera
+    /// images by the spec's cameras.
+    fn split(&self, mut flat: Vec<f32>, images: Vec<u8>) -> Result<Observation> {
         let (p, e) = (self.spec.proprio_dim, self.spec.extero_dim);
         if flat.len() != p + e {
             return Err(SimError::External(format!(
@@ -226,12 +273,52 @@ impl ManiSkillEnv {
                 flat.len()
             )));
         }
+        let cams = &self.spec.cameras;
+        let want: usize = cams.iter().map(|c| c.height * c.width * 3).sum();
+        if images.len() != want {
+            return Err(SimError::External(format!(
+                "ManiSkill camera images have {} bytes, expected {want} for cameras {:?}",
+                images.len(),
+                cams.iter().map(|c| c.name.as_str()).collect::<Vec<_>>()
+            )));
+        }
+        let mut rgb = Vec::with_capacity(cams.len());
+        let mut at = 0;
+        for c in cams {
+            let n = c.height * c.width * 3;
+            let img = TensorU8::new(images[at..at + n].to_vec(), &[c.height, c.width, 3])
+                .map_err(|err| SimError::External(format!("camera {}: {err}", c.name)))?;
+            rgb.push((c.name.clone(), img));
+            at += n;
+        }
         let extero = flat.split_off(p);
         Ok(Observation {
             proprio: flat,
             extero,
-            rgb: vec![],
+            rgb,
         })
+    }
+
+    /// The all-zero observation (after a Python error), images included.
+    fn zero_obs(&self) -> Observation {
+        Observation {
+            proprio: vec![0.0; self.spec.proprio_dim],
+            extero: vec![0.0; self.spec.extero_dim],
+            rgb: self
+                .spec
+                .cameras
+                .iter()
+                .map(|c| {
+                    (
+                        c.name.clone(),
+                        TensorU8::from_vec(
+                            vec![0; c.height * c.width * 3],
+                            &[c.height, c.width, 3],
+                        ),
+                    )
+                })
+                .collect(),
+        }
     }
 }
 
@@ -247,11 +334,7 @@ impl Env for ManiSkillEnv {
             Err(e) => {
                 self.done = false;
                 self.pending = Some(e.to_string());
-                Observation {
-                    proprio: vec![0.0; self.spec.proprio_dim],
-                    extero: vec![0.0; self.spec.extero_dim],
-                    rgb: vec![],
-                }
+                self.zero_obs()
             }
         }
     }
@@ -267,11 +350,7 @@ impl Env for ManiSkillEnv {
                 ERRORS_SURVIVED.fetch_add(1, Ordering::Relaxed);
                 self.recreate()?;
                 Ok(StepResult {
-                    obs: Observation {
-                        proprio: vec![0.0; self.spec.proprio_dim],
-                        extero: vec![0.0; self.spec.extero_dim],
-                        rgb: vec![],
-                    },
+                    obs: self.zero_obs(),
                     reward: 0.0,
                     terminated: true,
                     truncated: false,
@@ -326,33 +405,69 @@ pub(super) fn to_vec(py: Python<'_>, obj: &Bound<'_, PyAny>) -> Result<Vec<f32>>
         .map_err(|e| py_error(py, "reading a ManiSkill observation buffer", &e))
 }
 
+/// Copies the cameras' uint8 images array (or `None`: no cameras) into a `Vec`.
+fn images_vec(py: Python<'_>, obj: &Bound<'_, PyAny>) -> Result<Vec<u8>> {
+    if obj.is_none() {
+        return Ok(vec![]);
+    }
+    PyBuffer::<u8>::get(obj)
+        .and_then(|b| b.to_vec(py))
+        .map_err(|e| py_error(py, "reading ManiSkill camera images", &e))
+}
+
 /// Builds the Python env and reads its spec and layouts.
-fn make(venv: &VenvInfo, env_id: &str, max_episode_steps: Option<usize>) -> Result<Made> {
+fn make(
+    venv: &VenvInfo,
+    env_id: &str,
+    max_episode_steps: Option<usize>,
+    image_size: Option<usize>,
+) -> Result<Made> {
     with_python(|py| -> Result<Made> {
         let module = bridge(py, venv)?;
         let ctx = format!("creating ManiSkill env `{env_id}`");
         let b = module
             .getattr("Bridge")
-            .and_then(|cls| cls.call1((env_id, CONTROL_MODE, max_episode_steps)))
+            .and_then(|cls| cls.call1((env_id, CONTROL_MODE, max_episode_steps, image_size)))
             .map_err(|e| py_error(py, &ctx, &e))?;
-        let read = || -> PyResult<(f32, usize, usize, Layout, Layout)> {
+        type Read = (
+            f32,
+            usize,
+            usize,
+            Layout,
+            Layout,
+            Vec<(String, usize, usize)>,
+        );
+        let read = || -> PyResult<Read> {
             Ok((
                 b.getattr("control_hz")?.extract()?,
                 b.getattr("max_episode_steps")?.extract()?,
                 b.getattr("action_dim")?.extract()?,
                 b.getattr("proprio_layout")?.extract()?,
                 b.getattr("extero_layout")?.extract()?,
+                b.getattr("cameras")?.extract()?,
             ))
         };
-        let (control_hz, max_steps, action_dim, proprio_layout, extero_layout) =
+        let (control_hz, max_steps, action_dim, proprio_layout, extero_layout, cameras) =
             read().map_err(|e| py_error(py, &ctx, &e))?;
+        if image_size.is_some() && cameras.is_empty() {
+            return Err(SimError::InvalidOption(format!(
+                "ManiSkill env `{env_id}` has no cameras (sensor_data is empty)"
+            )));
+        }
         let spec = EnvSpec {
             task: format!("maniskill:{env_id}"),
             backend: "maniskill".into(),
             control_mode: CONTROL_MODE.into(),
             proprio_dim: proprio_layout.iter().map(|(_, n)| n).sum(),
             extero_dim: extero_layout.iter().map(|(_, n)| n).sum(),
-            cameras: vec![],
+            cameras: cameras
+                .into_iter()
+                .map(|(name, height, width)| CameraSpec {
+                    name,
+                    height,
+                    width,
+                })
+                .collect(),
             action_dim,
             control_hz,
             max_episode_steps: max_steps,

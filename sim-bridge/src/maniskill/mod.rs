@@ -1,5 +1,6 @@
 //! ManiSkill 3 tasks embedded through pyo3 (feature `maniskill`): venv discovery, the embedded
-//! interpreter, `ManiSkillEnv` (state observations, `pd_joint_delta_pos`, physx_cpu), and
+//! interpreter, `ManiSkillEnv` (state observations, optionally RGB cameras,
+//! `pd_joint_delta_pos`, physx_cpu), the CPU-render runtime for cameras (`render`), and
 //! privileged experts with perturbed demonstrations (`collect`).
 //!
 //! Python: the binary links whichever libpython pyo3 was built against and loads whatever the
@@ -13,7 +14,9 @@
 //! e.g. `panda_wristcam-0` then `-1`); extero = every leaf of the `extra` dict in sorted key
 //! order (e.g. StackCube: cubeA_pose, cubeA_to_cubeB_pos, cubeB_pose, tcp_pose,
 //! tcp_to_cubeA_pos, tcp_to_cubeB_pos); a Dict action space is the concatenation of its boxes
-//! in sorted key order. Actions are clipped to [-1, 1]; the reward is ManiSkill's `sparse` one.
+//! in sorted key order; cameras (when on) are the task's sensors in sorted name order, each an
+//! `rgb.<camera>` `[H, W, 3]` u8 image, with the same state layout (obs_mode
+//! `rgb+state_dict`). Actions are clipped to [-1, 1]; the reward is ManiSkill's `sparse` one.
 //!
 //! Threads: the GIL is taken only inside bridge calls (Rust-side validation and splitting run
 //! without it), and bridge calls are serialized process-wide, because ManiSkill's seeded
@@ -25,16 +28,18 @@ pub mod collect;
 mod env;
 pub mod import;
 mod python;
+pub mod render;
 mod venv;
 
 #[cfg(test)]
 mod tests;
 
 pub use env::{maniskill_seed, python_errors_survived, Layout, ManiSkillEnv, CONTROL_MODE};
+pub use render::{allow_reexec as allow_cpu_render_reexec, CpuRender, RENDER_ACTIVE_VAR};
 pub use venv::{inspect_venv, venv_dir, venv_from_env, VenvInfo, VENV_ENV_VAR};
 
 use crate::env::Env;
-use crate::error::{Result, SimError};
+use crate::error::Result;
 use crate::registry::EnvOptions;
 
 /// Task-id prefix the registry routes here: `maniskill:<ManiSkill env id>`.
@@ -48,15 +53,15 @@ pub const PAPER_TASKS: [&str; 4] = [
     "UnitreeG1TransportBox-v1",
 ];
 
-/// A ManiSkill env for registry options (state observations only, no cameras yet), in
-/// recovery mode: a Python error ends the episode as a failure and the env is recreated.
+/// A ManiSkill env for registry options (with `opts.camera`: every camera of the task at
+/// `opts.image_size`² pixels, see [`ManiSkillEnv::with_cameras`]), in recovery mode: a Python
+/// error ends the episode as a failure and the env is recreated.
 pub fn make_maniskill(env_id: &str, opts: &EnvOptions) -> Result<Box<dyn Env>> {
-    if opts.camera {
-        return Err(SimError::InvalidOption(
-            "ManiSkill camera observations are not supported yet (state observations only)".into(),
-        ));
-    }
-    let mut env = ManiSkillEnv::new(env_id, opts.max_episode_steps)?;
+    let mut env = if opts.camera {
+        ManiSkillEnv::with_cameras(env_id, opts.max_episode_steps, opts.image_size)?
+    } else {
+        ManiSkillEnv::new(env_id, opts.max_episode_steps)?
+    };
     env.set_recover(true);
     Ok(Box::new(env))
 }

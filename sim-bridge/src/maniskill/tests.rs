@@ -426,3 +426,104 @@ fn maniskill_import_h5_written_by_record_episode() {
         .to_string();
     assert!(err.contains("replay_trajectory"), "{err}");
 }
+
+#[test]
+fn maniskill_missing_cpu_render_runtime_is_a_one_line_error() {
+    let err = CpuRender::locate(Path::new("/nonexistent/crosta-cpu-render"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("tools/setup-maniskill.sh --cpu-render"),
+        "{err}"
+    );
+    assert!(err.contains("/nonexistent/crosta-cpu-render"), "{err}");
+    assert!(!err.contains('\n'), "{err}");
+}
+
+/// Marker the child process prints when the camera checks passed.
+const CAMERAS_OK: &str = "crosta-maniskill-cameras-ok";
+
+/// StackCube-v1 with its two cameras at 128² pixels: shapes, spec, non-constant images that
+/// change when the arm moves, state layout unchanged. Runs in a child process under the
+/// CPU-render runtime (`tools/setup-maniskill.sh --cpu-render`); skipped when it is missing.
+#[test]
+fn maniskill_stackcube_cameras_render() {
+    let Some(venv) = venv_or_skip("maniskill_stackcube_cameras_render") else {
+        return;
+    };
+    if !render::render_active() {
+        let runtime = match CpuRender::locate(&render::render_prefix(&venv.root)) {
+            Ok(r) => r,
+            Err(e) => {
+                eprintln!("skipping maniskill_stackcube_cameras_render: {e}");
+                return;
+            }
+        };
+        let exe = std::env::current_exe().expect("test binary path");
+        let name = format!(
+            "{}::maniskill_stackcube_cameras_render",
+            module_path!()
+                .split_once("::")
+                .map_or(module_path!(), |(_, m)| m)
+        );
+        let out = runtime
+            .command(
+                &exe,
+                [name.as_str(), "--exact", "--nocapture", "--test-threads=1"],
+            )
+            .output()
+            .expect("starting the test binary under the CPU-render loader");
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            out.status.success(),
+            "child under the runtime failed:\n{text}"
+        );
+        assert!(
+            text.contains(CAMERAS_OK),
+            "child did not run the checks:\n{text}"
+        );
+        return;
+    }
+    let mut env = ManiSkillEnv::with_options(venv, "StackCube-v1", None, Some(128)).unwrap();
+    let spec = env.spec().clone();
+    let names: Vec<&str> = spec.cameras.iter().map(|c| c.name.as_str()).collect();
+    assert_eq!(names, ["base_camera", "hand_camera"]);
+    assert!(spec
+        .cameras
+        .iter()
+        .all(|c| (c.height, c.width) == (128, 128)));
+    assert_eq!(
+        (spec.proprio_dim, spec.extero_dim),
+        (9, 30),
+        "state layout must not change with cameras"
+    );
+    let first = env.try_reset(3).unwrap();
+    let mut rng = SplitMix64::new(5);
+    let mut last = first.clone();
+    for _ in 0..5 {
+        last = env
+            .step(&random_action(&mut rng, spec.action_dim))
+            .unwrap()
+            .obs;
+    }
+    for (obs, when) in [(&first, "reset"), (&last, "step 5")] {
+        assert_eq!(obs.rgb.len(), 2, "{when}");
+        for (name, img) in &obs.rgb {
+            assert_eq!(img.shape(), [128, 128, 3], "{name} at {when}");
+            let d = img.data();
+            let (lo, hi) = (d.iter().min().unwrap(), d.iter().max().unwrap());
+            assert!(hi > lo, "{name} at {when}: constant image ({lo})");
+        }
+    }
+    // The wrist camera moves with the arm.
+    assert_ne!(
+        first.rgb[1].1.data(),
+        last.rgb[1].1.data(),
+        "hand_camera did not change"
+    );
+    println!("{CAMERAS_OK}");
+}
