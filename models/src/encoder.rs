@@ -8,8 +8,9 @@
 
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
-use crate::nn::{Act, Builder, Ctx, Linear, Mlp, RmsNorm};
-use crosta_autograd::{ParamId, Var};
+use crate::nn::{rms_rows_inplace, Act, Builder, Ctx, Linear, Mlp, RmsNorm};
+use crosta_autograd::{Graph, ParamId, ParamStore, Var};
+use crosta_core::ops::step_linear::{Epilogue, PackedLinear};
 use crosta_core::{EnvSpec, Tensor, TensorU8};
 
 /// Grid side of every camera's final feature map (16 tokens per camera).
@@ -35,6 +36,34 @@ pub fn cnn_layers(h: usize, w: usize) -> Option<usize> {
 pub(crate) struct CameraEncoder {
     convs: Vec<(ParamId, ParamId)>,
     proj: Linear,
+}
+
+impl CameraEncoder {
+    /// `[B,T,16,d]` tokens of one camera's images `[B,T,H,W,3]`.
+    fn tokens(&self, c: Ctx, img: &TensorU8) -> Var {
+        let g = c.g;
+        let (b, t, h, w) = (img.dim(0), img.dim(1), img.dim(2), img.dim(3));
+        let x = img.to_f32(1.0 / 255.0).reshape(&[b * t, h, w, 3]);
+        let mut x = g.permute(g.constant(x), &[0, 3, 1, 2]);
+        for &(cw, cb) in &self.convs {
+            x = g.gelu(g.conv2d(x, c.p(cw), Some(c.p(cb)), (2, 2), (1, 1)));
+        }
+        let ch = g.shape(x)[1];
+        let x = g.permute(x, &[0, 2, 3, 1]);
+        let x = g.reshape(x, &[b, t, CNN_GRID * CNN_GRID, ch]);
+        self.proj.fwd(c, x)
+    }
+}
+
+/// Step-mode snapshot of the encoder's MLP weights (packed) and token constants; cameras go
+/// through the graph with the live parameters.
+pub(crate) struct EncoderStep {
+    proprio: (PackedLinear, PackedLinear),
+    extero: Option<(PackedLinear, PackedLinear)>,
+    state_emb: Vec<f32>,
+    mask_token: Vec<f32>,
+    norm: Vec<f32>,
+    hid: Vec<f32>,
 }
 
 /// The shared encoder.
@@ -130,16 +159,7 @@ impl Encoder {
             ext.push(g.reshape(x, &[b, t, self.n_ext, d]));
         }
         for (cam, img) in self.cameras.iter().zip(rgb) {
-            let (h, w) = (img.dim(2), img.dim(3));
-            let x = img.to_f32(1.0 / 255.0).reshape(&[b * t, h, w, 3]);
-            let mut x = g.permute(g.constant(x), &[0, 3, 1, 2]);
-            for &(cw, cb) in &cam.convs {
-                x = g.gelu(g.conv2d(x, c.p(cw), Some(c.p(cb)), (2, 2), (1, 1)));
-            }
-            let ch = g.shape(x)[1];
-            let x = g.permute(x, &[0, 2, 3, 1]);
-            let x = g.reshape(x, &[b, t, CNN_GRID * CNN_GRID, ch]);
-            ext.push(cam.proj.fwd(c, x));
+            ext.push(cam.tokens(c, img));
         }
         let mut parts = vec![p];
         if !ext.is_empty() {
@@ -166,6 +186,89 @@ impl Encoder {
         };
         let z = g.add(z, c.p(self.state_emb));
         self.norm.fwd(c, z)
+    }
+}
+
+impl Encoder {
+    /// Packs the step-mode snapshot (weights as of now; bf16-rounded MLP weights when `bf16`).
+    pub fn step_weights(&self, s: &ParamStore, bf16: bool) -> EncoderStep {
+        let pk = |l: &Linear| {
+            let p = l.packed(s);
+            if bf16 {
+                p.to_bf16()
+            } else {
+                p
+            }
+        };
+        let pair = |m: &Mlp| (pk(&m.l0), pk(&m.l2));
+        EncoderStep {
+            proprio: pair(&self.proprio),
+            extero: self.extero.as_ref().map(pair),
+            state_emb: s.value(self.state_emb).data().to_vec(),
+            mask_token: s.value(self.mask_token).data().to_vec(),
+            norm: s.value(self.norm.w).data().to_vec(),
+            hid: Vec::new(),
+        }
+    }
+
+    /// Step mode: the normalized state tokens of one step, `z` `[B·N·d]` (overwritten), from
+    /// proprio `[B,P]`, extero `[B,E]`, images `[B,H,W,3]` per camera and `present` `[B]`
+    /// (shapes validated by the caller); equals [`Encoder::forward`] with T = 1.
+    #[allow(clippy::too_many_arguments)]
+    pub fn step_tokens(
+        &self,
+        w: &mut EncoderStep,
+        store: &ParamStore,
+        proprio: &Tensor,
+        extero: Option<&Tensor>,
+        rgb: &[TensorU8],
+        present: &[bool],
+        z: &mut [f32],
+    ) {
+        let (b, d, n) = (proprio.dim(0), self.d, self.n_tokens);
+        assert_eq!(z.len(), b * n * d, "Encoder::step_tokens: z length");
+        let ld = n * d;
+        // Each MLP's second layer writes its tokens straight into their slots of z.
+        let mlp =
+            |hid: &mut Vec<f32>, m: &(PackedLinear, PackedLinear), x: &[f32], z: &mut [f32]| {
+                hid.resize(b * m.0.out_features(), 0.0);
+                m.0.forward_into(x, b, hid, m.0.out_features(), Epilogue::Gelu, false);
+                m.1.forward_into(hid, b, z, ld, Epilogue::None, false);
+            };
+        mlp(&mut w.hid, &w.proprio, proprio.data(), z);
+        let mut tok = 1;
+        if let (Some(m), Some(e)) = (&w.extero, extero) {
+            mlp(&mut w.hid, m, e.data(), &mut z[d..]);
+            tok += self.n_ext;
+        }
+        if !self.cameras.is_empty() {
+            let g = Graph::inference();
+            let c = Ctx { g: &g, s: store };
+            for (cam, img) in self.cameras.iter().zip(rgb) {
+                let mut sh = img.shape().to_vec();
+                sh.insert(1, 1);
+                let v = g.value(cam.tokens(c, &img.reshaped(&sh)));
+                let per = CNN_GRID * CNN_GRID * d;
+                for bi in 0..b {
+                    z[bi * ld + tok * d..bi * ld + tok * d + per]
+                        .copy_from_slice(&v.data()[bi * per..(bi + 1) * per]);
+                }
+                tok += CNN_GRID * CNN_GRID;
+            }
+        }
+        if tok > 1 {
+            for (bi, _) in present.iter().enumerate().filter(|(_, &p)| !p) {
+                for t in 1..tok {
+                    z[bi * ld + t * d..bi * ld + (t + 1) * d].copy_from_slice(&w.mask_token);
+                }
+            }
+        }
+        for zb in z.chunks_exact_mut(ld) {
+            for (v, &e) in zb.iter_mut().zip(&w.state_emb) {
+                *v += e;
+            }
+            rms_rows_inplace(zb, &w.norm);
+        }
     }
 }
 

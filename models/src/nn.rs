@@ -3,6 +3,7 @@
 
 use crosta_autograd::{Graph, ParamId, ParamStore, Var};
 use crosta_core::ops::norm::{LAYER_NORM_EPS, RMS_NORM_EPS};
+use crosta_core::ops::step_linear::PackedLinear;
 use crosta_core::rng::{linear_init, normal_tensor, Rng};
 use crosta_core::Tensor;
 
@@ -83,6 +84,20 @@ impl Linear {
     pub fn fwd(&self, c: Ctx, x: Var) -> Var {
         c.g.linear(x, c.p(self.w), self.b.map(|b| c.p(b)))
     }
+
+    /// A packed snapshot of the layer for step mode.
+    pub fn packed(&self, s: &ParamStore) -> PackedLinear {
+        Linear::packed_cat(&[*self], s)
+    }
+
+    /// A packed snapshot of same-input layers whose outputs are concatenated in order.
+    pub fn packed_cat(parts: &[Linear], s: &ParamStore) -> PackedLinear {
+        let ps: Vec<_> = parts
+            .iter()
+            .map(|l| (s.value(l.w), l.b.map(|b| s.value(b))))
+            .collect();
+        PackedLinear::cat(&ps)
+    }
 }
 
 /// RMSNorm over the last axis.
@@ -142,6 +157,74 @@ impl Mlp {
             Act::Relu => c.g.relu(h),
         };
         self.l2.fwd(c, h)
+    }
+}
+
+/// Step mode: `dst[r] = RMSNorm(src[r]) ⊙ w` for every row of width `w.len()` (as
+/// `ops::norm::rms_norm`, eps = `RMS_NORM_EPS`).
+pub(crate) fn rms_rows(src: &[f32], w: &[f32], dst: &mut [f32]) {
+    let d = w.len();
+    if d == 0 {
+        return;
+    }
+    for (o, x) in dst.chunks_exact_mut(d).zip(src.chunks_exact(d)) {
+        let ms = x.iter().map(|&v| v * v).sum::<f32>() / d as f32;
+        let r = 1.0 / (ms + RMS_NORM_EPS).sqrt();
+        for ((o, &v), &wv) in o.iter_mut().zip(x).zip(w) {
+            *o = v * (r * wv);
+        }
+    }
+}
+
+/// [`rms_rows`] in place.
+pub(crate) fn rms_rows_inplace(x: &mut [f32], w: &[f32]) {
+    let d = w.len();
+    if d == 0 {
+        return;
+    }
+    for x in x.chunks_exact_mut(d) {
+        let ms = x.iter().map(|&v| v * v).sum::<f32>() / d as f32;
+        let r = 1.0 / (ms + RMS_NORM_EPS).sqrt();
+        for (v, &wv) in x.iter_mut().zip(w) {
+            *v *= r * wv;
+        }
+    }
+}
+
+/// Step mode: token-layout rows `src[(b·X + x)·ld + off + h·dh ..][..dh]` → `dst`
+/// `[B,H,X,dh]` (the layout of the step caches); `dst.len()` = B·H·X·dh.
+pub(crate) fn heads_from_tokens(
+    src: &[f32],
+    ld: usize,
+    off: usize,
+    x: usize,
+    h: usize,
+    dh: usize,
+    dst: &mut [f32],
+) {
+    let b = dst.len() / (h * x * dh).max(1);
+    for bi in 0..b {
+        for hh in 0..h {
+            for xi in 0..x {
+                let s = (bi * x + xi) * ld + off + hh * dh;
+                let d = ((bi * h + hh) * x + xi) * dh;
+                dst[d..d + dh].copy_from_slice(&src[s..s + dh]);
+            }
+        }
+    }
+}
+
+/// Step mode: `[B,H,X,dh]` → token layout `[B·X, H·dh]`.
+pub(crate) fn tokens_from_heads(src: &[f32], x: usize, h: usize, dh: usize, dst: &mut [f32]) {
+    let b = src.len() / (h * x * dh).max(1);
+    for bi in 0..b {
+        for hh in 0..h {
+            for xi in 0..x {
+                let s = ((bi * h + hh) * x + xi) * dh;
+                let d = (bi * x + xi) * h * dh + hh * dh;
+                dst[d..d + dh].copy_from_slice(&src[s..s + dh]);
+            }
+        }
     }
 }
 

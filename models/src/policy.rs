@@ -62,6 +62,7 @@ pub struct EpisodeState {
     /// Opt-in: record STA state-transition weights at each step (sta / nohist only).
     pub record_attention: bool,
     mode: StepMode,
+    bf16_weights: bool,
     pub(crate) window: ObsWindow,
     /// Architecture-specific caches.
     pub(crate) inner: Box<dyn Any + Send>,
@@ -75,6 +76,7 @@ impl EpisodeState {
             steps: vec![0; num_envs],
             record_attention: false,
             mode: StepMode::Exact,
+            bf16_weights: false,
             window: ObsWindow::new(num_envs, history + 1),
             inner,
         }
@@ -89,6 +91,21 @@ impl EpisodeState {
     /// The step mode.
     pub fn mode(&self) -> StepMode {
         self.mode
+    }
+
+    /// Opt-in (call before the first step): Cached steps of the decoder policies (sta, nohist,
+    /// xattn) read bf16-rounded copies of the linear weights (activations, biases, norms,
+    /// embeddings and accumulation stay f32): half the weight bytes per step. Actions then
+    /// differ from f32 by rounding only (each weight moves ≤ 2⁻⁸ relative; the tests bound the
+    /// action difference, see `transformer::tests`). Other archs and Exact mode ignore it.
+    pub fn with_bf16_weights(mut self, on: bool) -> EpisodeState {
+        self.bf16_weights = on;
+        self
+    }
+
+    /// Whether Cached steps use bf16 weights ([`EpisodeState::with_bf16_weights`]).
+    pub fn bf16_weights(&self) -> bool {
+        self.bf16_weights
     }
 
     /// The caches as `T` (panics on a state made by another policy kind: a caller bug).

@@ -4,20 +4,26 @@
 //! Per block (pre-norm): x += SelfAttn(RMSNorm₁ x) over the window's decoder tokens;
 //! x += Cross(RMSNorm₂ x, Z) with Z the window's state tokens; x += FFN(RMSNorm₃ x).
 //! Then RMSNorm and a per-token MLP head → one action value per joint.
+//!
+//! Cached step mode runs off the graph: a packed snapshot of the weights (`FastNet`, built with
+//! the caches; q/k/v and cross k/v/s fused into one product each) and preallocated buffers;
+//! same math as sequence mode (tests: step == sequence ≤ 1e-4).
 
 use crate::config::{Arch, ModelConfig};
-use crate::encoder::Encoder;
+use crate::encoder::{Encoder, EncoderStep};
 use crate::error::Result;
 use crate::nn::{
-    merge_heads, split_heads, step_heads, unstep_heads, Act, Builder, Ctx, Linear, Mlp, RmsNorm,
+    heads_from_tokens, merge_heads, rms_rows, split_heads, step_heads, tokens_from_heads,
+    unstep_heads, Act, Builder, Ctx, Linear, Mlp, RmsNorm,
 };
 use crate::policy::{
-    begin_step, check_seq, check_step, end_step, step_as_seq, AttentionMaps, EpisodeState, Policy,
-    SeqBatch, StepMode, StepObs,
+    begin_step, check_seq, check_step, end_step, AttentionMaps, EpisodeState, Policy, SeqBatch,
+    StepMode, StepObs,
 };
 use crate::xattn::{xattn_seq, XattnCache};
 use crosta_autograd::{Graph, ParamId, ParamStore, Var};
 use crosta_core::attention::{to_heads, KvCache, StaCache, StaStepConfig, StaStrategy};
+use crosta_core::ops::step_linear::{Epilogue, PackedLinear};
 use crosta_core::rng::Rng;
 use crosta_core::{EnvSpec, Tensor};
 
@@ -97,9 +103,56 @@ pub(crate) struct DecoderPolicy {
     sta: bool,
 }
 
+/// Step-mode snapshot of one block: packed weights (same-input projections concatenated).
+struct FastBlock {
+    norm1: Vec<f32>,
+    /// Self-attention q, k, v as one `[3d, d]` product.
+    qkv: PackedLinear,
+    o: PackedLinear,
+    norm2: Vec<f32>,
+    cq: PackedLinear,
+    /// Cross k, v (and s for STA) of the state tokens as one `[2d or 3d, d]` product.
+    ckvs: PackedLinear,
+    co: PackedLinear,
+    norm3: Vec<f32>,
+    f0: PackedLinear,
+    f2: PackedLinear,
+}
+
+/// Step-mode network: the packed snapshot plus scratch buffers sized for the batch, so a
+/// cached step runs without the graph and without per-op allocation.
+struct FastNet {
+    enc: EncoderStep,
+    in_proj: PackedLinear,
+    joint_emb: Vec<f32>,
+    blocks: Vec<FastBlock>,
+    norm: Vec<f32>,
+    h0: PackedLinear,
+    h2: PackedLinear,
+    /// Residual stream `[B·M, d]`, its normalized copy, and a wide buffer (3d or FFN width).
+    x: Vec<f32>,
+    xn: Vec<f32>,
+    wide: Vec<f32>,
+    /// State tokens `[B·N, d]` and their projections `[B·N, 2d or 3d]`.
+    z: Vec<f32>,
+    zp: Vec<f32>,
+    /// Head layouts `[B,H,M,dh]` (q, k, v of self-attention; cross q) and `[B,H,N,dh]`.
+    sq: Tensor,
+    sk: Tensor,
+    sv: Tensor,
+    cq: Tensor,
+    ck: Tensor,
+    cv: Tensor,
+    cs: Tensor,
+    /// Attention output `[B,H,M,dh]` and in token layout `[B·M, d]`.
+    att: Vec<f32>,
+    att_t: Vec<f32>,
+}
+
 /// Step caches of a decoder policy.
 struct DecState {
     built: bool,
+    net: Option<FastNet>,
     kv: Vec<KvCache>,
     sta: Vec<StaCache>,
     xc: Vec<XattnCache>,
@@ -228,6 +281,7 @@ impl Policy for DecoderPolicy {
         // Caches are built on the first Cached-mode step (Exact mode never needs them).
         let st = DecState {
             built: false,
+            net: None,
             kv: Vec::new(),
             sta: Vec::new(),
             xc: Vec::new(),
@@ -247,9 +301,10 @@ impl Policy for DecoderPolicy {
         let steps = state.steps.clone();
         let record = state.record_attention;
         let num_envs = state.num_envs;
+        let bf16 = state.bf16_weights();
         let st: &mut DecState = state.inner_mut();
         if !st.built {
-            self.build_caches(st, num_envs);
+            self.build_caches(st, num_envs, bf16);
         }
         for &e in &reset {
             for kv in &mut st.kv {
@@ -263,58 +318,9 @@ impl Policy for DecoderPolicy {
             }
             st.maps[e] = None;
         }
-        let g = Graph::inference();
-        let c = Ctx {
-            g: &g,
-            s: &self.store,
-        };
-        let h = self.cfg.n_heads;
-        let sb = step_as_seq(obs);
-        let z = self.enc.forward(
-            c,
-            &sb.proprio,
-            sb.extero.as_ref(),
-            &sb.rgb,
-            &sb.extero_present,
-        );
-        let mut x = self.input_tokens(c, &sb.proprio);
-        let mut layer_maps = Vec::new();
-        for (l, blk) in self.blocks.iter().enumerate() {
-            let a = blk.self_attn.step(c, blk.norm1.fwd(c, x), h, &mut st.kv[l]);
-            x = g.add(x, a);
-            let cr = &blk.cross;
-            let q = step_heads(&g, cr.q.fwd(c, blk.norm2.fwd(c, x)), h);
-            let kz = step_heads(&g, cr.k.fwd(c, z), h);
-            let vz = step_heads(&g, cr.v.fwd(c, z), h);
-            let a = match &cr.s {
-                Some(sl) => {
-                    let s = step_heads(&g, sl.fwd(c, z), h);
-                    self.push_s(&mut st.ring_s[l], &s, &steps);
-                    if record {
-                        layer_maps.push(self.maps_of(&st.ring_s[l], &st.e[l], &steps));
-                    }
-                    st.sta[l].step(&q, &kz, &s, &vz)
-                }
-                None => st.xc[l].step(&q, &kz, &vz),
-            };
-            x = g.add(x, cr.o.fwd(c, unstep_heads(&g, a)));
-            let f = blk.ffn.fwd(c, blk.norm3.fwd(c, x), Act::Gelu);
-            x = g.add(x, f);
-        }
-        if record && self.sta {
-            for e in 0..steps.len() {
-                st.maps[e] = Some(
-                    layer_maps
-                        .iter()
-                        .map(|lm: &Vec<Tensor>| lm[e].clone())
-                        .collect(),
-                );
-            }
-        }
-        let y = g.value(self.output(c, x));
+        let y = self.step_cached(st, obs, &steps, record);
         end_step(state);
-        let b = y.dim(0);
-        Ok(y.reshaped(&[b, self.spec.action_dim]))
+        Ok(y)
     }
 
     fn attention_maps(&self, state: &EpisodeState, env: usize) -> Option<AttentionMaps> {
@@ -325,7 +331,7 @@ impl Policy for DecoderPolicy {
 
 impl DecoderPolicy {
     /// Allocates the step caches of every layer (snapshots of the lag embeddings inside).
-    fn build_caches(&self, st: &mut DecState, num_envs: usize) {
+    fn build_caches(&self, st: &mut DecState, num_envs: usize, bf16: bool) {
         let g = Graph::inference();
         let c = Ctx {
             g: &g,
@@ -369,7 +375,213 @@ impl DecoderPolicy {
                 ));
             }
         }
+        st.net = Some(self.fast_net(num_envs, bf16));
         st.built = true;
+    }
+
+    /// Packs the step-mode network for `b` envs (a snapshot of the parameters; linear weights
+    /// rounded to bf16 when `bf16`).
+    fn fast_net(&self, b: usize, bf16: bool) -> FastNet {
+        let s = &self.store;
+        let cvt = |p: PackedLinear| if bf16 { p.to_bf16() } else { p };
+        let pk = |l: &Linear| cvt(l.packed(s));
+        let pc = |ls: &[Linear]| cvt(Linear::packed_cat(ls, s));
+        let v = |id: ParamId| s.value(id).data().to_vec();
+        let (d, m, n, h) = (
+            self.cfg.d_model,
+            self.spec.action_dim,
+            self.enc.n_tokens,
+            self.cfg.n_heads,
+        );
+        let dh = self.cfg.head_dim();
+        let blocks: Vec<FastBlock> = self
+            .blocks
+            .iter()
+            .map(|blk| {
+                let a = &blk.self_attn;
+                let cr = &blk.cross;
+                let mut kvs = vec![cr.k, cr.v];
+                kvs.extend(cr.s);
+                FastBlock {
+                    norm1: v(blk.norm1.w),
+                    qkv: pc(&[a.q, a.k, a.v]),
+                    o: pk(&a.o),
+                    norm2: v(blk.norm2.w),
+                    cq: pk(&cr.q),
+                    ckvs: pc(&kvs),
+                    co: pk(&cr.o),
+                    norm3: v(blk.norm3.w),
+                    f0: pk(&blk.ffn.l0),
+                    f2: pk(&blk.ffn.l2),
+                }
+            })
+            .collect();
+        let wide = blocks
+            .iter()
+            .map(|f| f.qkv.out_features().max(f.f0.out_features()))
+            .max()
+            .unwrap_or(0)
+            .max(d);
+        let zw = blocks
+            .iter()
+            .map(|f| f.ckvs.out_features())
+            .max()
+            .unwrap_or(0);
+        let hm = || Tensor::zeros(&[b, h, m, dh]);
+        let hn = || Tensor::zeros(&[b, h, n, dh]);
+        FastNet {
+            enc: self.enc.step_weights(s, bf16),
+            in_proj: pk(&self.in_proj),
+            joint_emb: v(self.joint_emb),
+            blocks,
+            norm: v(self.norm.w),
+            h0: pk(&self.head.l0),
+            h2: pk(&self.head.l2),
+            x: vec![0.0; b * m * d],
+            xn: vec![0.0; b * m * d],
+            wide: vec![0.0; b * m * wide],
+            z: vec![0.0; b * n * d],
+            zp: vec![0.0; b * n * zw],
+            sq: hm(),
+            sk: hm(),
+            sv: hm(),
+            cq: hm(),
+            ck: hn(),
+            cv: hn(),
+            cs: hn(),
+            att: vec![0.0; b * h * m * dh],
+            att_t: vec![0.0; b * m * d],
+        }
+    }
+
+    /// One cached step on the packed network (inputs validated, caches reset as asked):
+    /// actions `[B, A]`. Same math as `forward_inner` at the newest step of each env.
+    fn step_cached(
+        &self,
+        st: &mut DecState,
+        obs: &StepObs,
+        steps: &[usize],
+        record: bool,
+    ) -> Tensor {
+        let (d, m, n, h) = (
+            self.cfg.d_model,
+            self.spec.action_dim,
+            self.enc.n_tokens,
+            self.cfg.n_heads,
+        );
+        let dh = self.cfg.head_dim();
+        let b = obs.proprio.dim(0);
+        let (bm, bn) = (b * m, b * n);
+        let DecState {
+            net,
+            kv,
+            sta,
+            xc,
+            e,
+            ring_s,
+            maps,
+            ..
+        } = st;
+        let net = net
+            .as_mut()
+            .expect("step caches built before a cached step");
+        let FastNet {
+            enc,
+            in_proj,
+            joint_emb,
+            blocks,
+            norm,
+            h0,
+            h2,
+            x,
+            xn,
+            wide,
+            z,
+            zp,
+            sq,
+            sk,
+            sv,
+            cq,
+            ck,
+            cv,
+            cs,
+            att,
+            att_t,
+        } = net;
+        self.enc.step_tokens(
+            enc,
+            &self.store,
+            &obs.proprio,
+            obs.extero.as_ref(),
+            &obs.rgb,
+            &obs.extero_present,
+            z,
+        );
+        // Decoder input: Linear(proprio) broadcast over the M joint tokens + joint embedding.
+        in_proj.forward_into(obs.proprio.data(), b, xn, d, Epilogue::None, false);
+        for bi in 0..b {
+            let p = &xn[bi * d..(bi + 1) * d];
+            for mi in 0..m {
+                let row = &mut x[(bi * m + mi) * d..(bi * m + mi + 1) * d];
+                for ((o, &pv), &ev) in row.iter_mut().zip(p).zip(&joint_emb[mi * d..]) {
+                    *o = pv + ev;
+                }
+            }
+        }
+        let mut layer_maps = Vec::new();
+        for (l, fb) in blocks.iter().enumerate() {
+            // x += SelfAttn(RMSNorm₁ x) through the KV cache.
+            rms_rows(x, &fb.norm1, xn);
+            let w3 = fb.qkv.out_features();
+            fb.qkv.forward_into(xn, bm, wide, w3, Epilogue::None, false);
+            heads_from_tokens(wide, w3, 0, m, h, dh, sq.data_mut());
+            heads_from_tokens(wide, w3, d, m, h, dh, sk.data_mut());
+            heads_from_tokens(wide, w3, 2 * d, m, h, dh, sv.data_mut());
+            let a = kv[l].step(sq, sk, sv);
+            tokens_from_heads(a.data(), m, h, dh, att_t);
+            fb.o.forward_into(att_t, bm, x, d, Epilogue::None, true);
+            // x += Cross(RMSNorm₂ x, z).
+            rms_rows(x, &fb.norm2, xn);
+            fb.cq.forward_into(xn, bm, wide, d, Epilogue::None, false);
+            heads_from_tokens(wide, d, 0, m, h, dh, cq.data_mut());
+            let zw = fb.ckvs.out_features();
+            fb.ckvs.forward_into(z, bn, zp, zw, Epilogue::None, false);
+            heads_from_tokens(zp, zw, 0, n, h, dh, ck.data_mut());
+            heads_from_tokens(zp, zw, d, n, h, dh, cv.data_mut());
+            if self.sta {
+                heads_from_tokens(zp, zw, 2 * d, n, h, dh, cs.data_mut());
+                self.push_s(&mut ring_s[l], cs, steps);
+                if record {
+                    layer_maps.push(self.maps_of(&ring_s[l], &e[l], steps));
+                }
+                sta[l].step_into(cq, ck, cs, cv, att);
+                tokens_from_heads(att, m, h, dh, att_t);
+            } else {
+                let a = xc[l].step(cq, ck, cv);
+                tokens_from_heads(a.data(), m, h, dh, att_t);
+            }
+            fb.co.forward_into(att_t, bm, x, d, Epilogue::None, true);
+            // x += FFN(RMSNorm₃ x).
+            rms_rows(x, &fb.norm3, xn);
+            let fw = fb.f0.out_features();
+            fb.f0.forward_into(xn, bm, wide, fw, Epilogue::Gelu, false);
+            fb.f2.forward_into(wide, bm, x, d, Epilogue::None, true);
+        }
+        if record && self.sta {
+            for e in 0..steps.len() {
+                maps[e] = Some(
+                    layer_maps
+                        .iter()
+                        .map(|lm: &Vec<Tensor>| lm[e].clone())
+                        .collect(),
+                );
+            }
+        }
+        // Final norm + head (d → d, GELU, → 1 per joint token).
+        rms_rows(x, norm, xn);
+        h0.forward_into(xn, bm, wide, d, Epilogue::Gelu, false);
+        let y = h2.forward(wide, bm, Epilogue::None);
+        Tensor::from_vec(y, &[b, m])
     }
 
     /// Stores s `[B,H,N,ds]` of the current step into the ring (slot t mod (k+1)).
@@ -506,5 +718,63 @@ impl DecoderPolicy {
             x = g.add(x, f);
         }
         self.output(c, x)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::config::{Arch, ModelConfig};
+    use crate::policy::{build_policy, StepMode, StepObs};
+    use crosta_core::rng::{normal_tensor, Rng};
+    use crosta_core::EnvSpec;
+
+    /// Stated tolerance of bf16 weights vs f32 (Cached steps, `small` preset, random init):
+    /// max |Δaction| ≤ `BF16_TOL` · (1 + max |action|) (measured ≈ 1.5e-3).
+    const BF16_TOL: f32 = 5e-3;
+
+    /// bf16 weights change the actions by rounding only: close to f32, but not identical.
+    #[test]
+    fn bf16_weights_stay_close_to_f32() {
+        let spec = EnvSpec {
+            task: "t".into(),
+            backend: "embedded".into(),
+            control_mode: "pd_joint_delta_pos".into(),
+            proprio_dim: 9,
+            extero_dim: 30,
+            cameras: Vec::new(),
+            action_dim: 8,
+            control_hz: 20.0,
+            max_episode_steps: 200,
+        };
+        for arch in [Arch::Sta, Arch::Xattn] {
+            let cfg = ModelConfig::preset("small", arch).unwrap();
+            let p = build_policy(&cfg, &spec, 4).unwrap();
+            let b = 2;
+            let mut f32s = p.new_state(b).with_mode(StepMode::Cached);
+            let mut bf16 = p
+                .new_state(b)
+                .with_mode(StepMode::Cached)
+                .with_bf16_weights(true);
+            let mut rng = Rng::new(9);
+            let (mut worst, mut differs) = (0.0f32, false);
+            for t in 0..20 {
+                let obs = StepObs {
+                    proprio: normal_tensor(&mut rng, &[b, 9], 0.0, 1.0),
+                    extero: Some(normal_tensor(&mut rng, &[b, 30], 0.0, 1.0)),
+                    rgb: Vec::new(),
+                    extero_present: vec![t % 7 != 3; b],
+                    episode_start: vec![t == 0; b],
+                };
+                let y = p.step(&mut f32s, &obs).unwrap();
+                let yb = p.step(&mut bf16, &obs).unwrap();
+                let scale = 1.0 + y.data().iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                let d = y.max_abs_diff(&yb);
+                worst = worst.max(d / scale);
+                differs |= d > 0.0;
+            }
+            eprintln!("{arch:?}: bf16 vs f32 max |Δ|/(1+max|y|) = {worst:.2e}");
+            assert!(worst <= BF16_TOL, "{arch:?}: bf16 off by {worst}");
+            assert!(differs, "{arch:?}: bf16 flag had no effect");
+        }
     }
 }

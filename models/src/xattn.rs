@@ -116,61 +116,78 @@ impl XattnCache {
         self.steps[e] = 0;
     }
 
-    /// One step: q `[B,H,M,dh]`, kz/vz `[B,H,N,dh]` → `[B,H,M,dh]`.
+    /// One step: q `[B,H,M,dh]`, kz/vz `[B,H,N,dh]` → `[B,H,M,dh]`. (env, head) pairs run
+    /// in parallel (each owns its ring slice and output rows).
     pub fn step(&mut self, q: &Tensor, kz: &Tensor, vz: &Tensor) -> Tensor {
+        use rayon::prelude::*;
         let (b, h, n, dh, k) = (self.b, self.h, self.n, self.dh, self.k);
         let m = q.dim(2);
         let cap = k + 1;
         let blk = n * dh;
         let scale = 1.0 / (dh as f32).sqrt();
         let mut out = vec![0.0f32; b * h * m * dh];
-        for e in 0..b {
-            let t = self.steps[e];
+        let (ke, ve, steps) = (&self.ke, &self.ve, &self.steps);
+        let f = |i: usize, kr: &mut [f32], vr: &mut [f32], o: &mut [f32]| {
+            let (e, hh) = (i / h, i % h);
+            let t = steps[e];
             let nwin = t.min(k) + 1;
-            for hh in 0..h {
-                let i = e * h + hh;
-                let ring = i * cap * blk;
-                let slot = ring + (t % cap) * blk;
-                self.kz[slot..slot + blk].copy_from_slice(&kz.data()[i * blk..(i + 1) * blk]);
-                self.vz[slot..slot + blk].copy_from_slice(&vz.data()[i * blk..(i + 1) * blk]);
-                let eoff = hh * cap * blk;
-                let mut sc = vec![0.0f32; nwin * n];
-                for mm in 0..m {
-                    let qr = &q.data()[(i * m + mm) * dh..(i * m + mm + 1) * dh];
-                    for w in 0..nwin {
-                        let tau = t + 1 - nwin + w;
-                        let j = t - tau;
-                        let ks = ring + (tau % cap) * blk;
-                        for nn in 0..n {
-                            let kr = &self.kz[ks + nn * dh..ks + (nn + 1) * dh];
-                            let er =
-                                &self.ke[eoff + (j * n + nn) * dh..eoff + (j * n + nn + 1) * dh];
-                            let s: f32 = (0..dh).map(|x| qr[x] * (kr[x] + er[x])).sum();
-                            sc[w * n + nn] = s * scale;
-                        }
+            let slot = (t % cap) * blk;
+            kr[slot..slot + blk].copy_from_slice(&kz.data()[i * blk..(i + 1) * blk]);
+            vr[slot..slot + blk].copy_from_slice(&vz.data()[i * blk..(i + 1) * blk]);
+            let eoff = hh * cap * blk;
+            let mut sc = vec![0.0f32; nwin * n];
+            for mm in 0..m {
+                let qr = &q.data()[(i * m + mm) * dh..(i * m + mm + 1) * dh];
+                for w in 0..nwin {
+                    let tau = t + 1 - nwin + w;
+                    let j = t - tau;
+                    let ks = (tau % cap) * blk;
+                    for nn in 0..n {
+                        let kk = &kr[ks + nn * dh..ks + (nn + 1) * dh];
+                        let er = &ke[eoff + (j * n + nn) * dh..eoff + (j * n + nn + 1) * dh];
+                        let s: f32 = (0..dh).map(|x| qr[x] * (kk[x] + er[x])).sum();
+                        sc[w * n + nn] = s * scale;
                     }
-                    let mx = sc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    sc.iter_mut()
-                        .for_each(|s| *s = crosta_core::ops::fastmath::exp_f32(*s - mx));
-                    let z: f32 = sc.iter().sum();
-                    let o = &mut out[(i * m + mm) * dh..(i * m + mm + 1) * dh];
-                    for w in 0..nwin {
-                        let tau = t + 1 - nwin + w;
-                        let j = t - tau;
-                        let vs = ring + (tau % cap) * blk;
-                        for nn in 0..n {
-                            let p = sc[w * n + nn] / z;
-                            let vr = &self.vz[vs + nn * dh..vs + (nn + 1) * dh];
-                            let er =
-                                &self.ve[eoff + (j * n + nn) * dh..eoff + (j * n + nn + 1) * dh];
-                            for x in 0..dh {
-                                o[x] += p * (vr[x] + er[x]);
-                            }
+                }
+                let mx = sc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                sc.iter_mut()
+                    .for_each(|s| *s = crosta_core::ops::fastmath::exp_f32(*s - mx));
+                let z: f32 = sc.iter().sum();
+                let o = &mut o[mm * dh..(mm + 1) * dh];
+                for w in 0..nwin {
+                    let tau = t + 1 - nwin + w;
+                    let j = t - tau;
+                    let vs = (tau % cap) * blk;
+                    for nn in 0..n {
+                        let p = sc[w * n + nn] / z;
+                        let vv = &vr[vs + nn * dh..vs + (nn + 1) * dh];
+                        let er = &ve[eoff + (j * n + nn) * dh..eoff + (j * n + nn + 1) * dh];
+                        for x in 0..dh {
+                            o[x] += p * (vv[x] + er[x]);
                         }
                     }
                 }
             }
-            self.steps[e] += 1;
+        };
+        let chunk = (m * dh).max(1);
+        let ring = (cap * blk).max(1);
+        if b * h > 1 && !crosta_core::threads::in_worker() {
+            self.kz
+                .par_chunks_mut(ring)
+                .zip(self.vz.par_chunks_mut(ring))
+                .zip(out.par_chunks_mut(chunk))
+                .enumerate()
+                .for_each(|(i, ((kr, vr), o))| f(i, kr, vr, o));
+        } else {
+            self.kz
+                .chunks_mut(ring)
+                .zip(self.vz.chunks_mut(ring))
+                .zip(out.chunks_mut(chunk))
+                .enumerate()
+                .for_each(|(i, ((kr, vr), o))| f(i, kr, vr, o));
+        }
+        for s in &mut self.steps {
+            *s += 1;
         }
         Tensor::from_vec(out, &[b, h, m, dh])
     }

@@ -6,7 +6,8 @@
 //! batches 1 and 64. Optional image path (`--image`): sta with two 128×128 cameras
 //! (E = 0, N = 33), config label `<config>-img`.
 //!
-//! Impls: `crosta` (StepMode::Cached: KV / STA caches), `crosta-exact` (StepMode::Exact:
+//! Impls: `crosta` (StepMode::Cached: KV / STA caches), `crosta-bf16` (the same with the opt-in
+//! bf16 weights, `EpisodeState::with_bf16_weights`; only with `--impls`), `crosta-exact` (StepMode::Exact:
 //! recompute over W(t); transformers only — tcn/lstm always recompute their core), `torch-window`
 //! (the twin's forward_sequence over W(t) each step), `torch-cached` (the twin's incremental
 //! stepper). Every row is one step on a warm state (k+1 steps taken first); crosta and torch both
@@ -47,6 +48,17 @@ pub struct Args {
     /// Skip the PyTorch rows.
     #[arg(long)]
     pub no_torch: bool,
+    /// Impls to time (comma-separated: crosta, crosta-bf16, crosta-exact, torch-window,
+    /// torch-cached; default all that apply except crosta-bf16, the opt-in bf16 weights).
+    #[arg(long, value_delimiter = ',')]
+    pub impls: Vec<String>,
+    /// Time budget per row in seconds (default 0.6, quick 0.15; at most 500 reps per row).
+    #[arg(long)]
+    pub budget: Option<f64>,
+    /// Also report CPU time per crosta step (all threads, from /proc/self/task/*/schedstat):
+    /// less sensitive than wall time to other processes on a shared machine.
+    #[arg(long)]
+    pub cpu: bool,
     /// Virtualenv with PyTorch (default: $CROSTA_VENV, then ~/.cache/crosta/maniskill-venv).
     #[arg(long)]
     pub venv: Option<PathBuf>,
@@ -119,8 +131,12 @@ fn obs(spec: &EnvSpec, b: usize, seed: u64, start: bool) -> StepObs {
     }
 }
 
-/// Median ms of `f` after the warm-up done by the caller: ≥ `min_reps`, up to `budget_s`.
-fn median_ms(mut f: impl FnMut() -> Result<()>, budget_s: f64, min_reps: usize) -> Result<f64> {
+/// (Median, minimum) ms of `f` after the warm-up done by the caller: ≥ `min_reps`, up to `budget_s`.
+fn quantiles_ms(
+    mut f: impl FnMut() -> Result<()>,
+    budget_s: f64,
+    min_reps: usize,
+) -> Result<(f64, f64)> {
     let start = Instant::now();
     let mut v = Vec::new();
     while v.len() < min_reps || (start.elapsed().as_secs_f64() < budget_s && v.len() < 500) {
@@ -129,30 +145,70 @@ fn median_ms(mut f: impl FnMut() -> Result<()>, budget_s: f64, min_reps: usize) 
         v.push(t0.elapsed().as_secs_f64() * 1e3);
     }
     v.sort_by(|a, b| a.total_cmp(b));
-    Ok(v[v.len() / 2])
+    Ok((v[v.len() / 2], v[0]))
 }
 
-/// crosta step latency of `policy` in `mode` at batch `b` (warm: k+1 steps first).
+/// Nanoseconds this process's threads have run on a CPU (Linux; None elsewhere).
+fn process_cpu_ns() -> Option<u64> {
+    let mut total = 0u64;
+    for t in std::fs::read_dir("/proc/self/task").ok()? {
+        let p = t.ok()?.path().join("schedstat");
+        let s = std::fs::read_to_string(p).ok()?;
+        total += s.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(total)
+}
+
+/// crosta step latency of `policy` in `mode` at batch `b` (warm: k+1 steps first); with
+/// `cpu`, also prints the mean CPU time per step over the timed steps.
 fn crosta_ms(
     policy: &dyn Policy,
     b: usize,
     mode: StepMode,
     budget: f64,
     min_reps: usize,
+    cpu: bool,
+) -> Result<f64> {
+    crosta_ms_with(policy, b, mode, false, budget, min_reps, cpu)
+}
+
+/// [`crosta_ms`] with the opt-in bf16 weights (`EpisodeState::with_bf16_weights`).
+fn crosta_ms_with(
+    policy: &dyn Policy,
+    b: usize,
+    mode: StepMode,
+    bf16: bool,
+    budget: f64,
+    min_reps: usize,
+    cpu: bool,
 ) -> Result<f64> {
     let spec = policy.spec();
     let first = obs(spec, b, 1, true);
     let next = obs(spec, b, 2, false);
-    let mut st = policy.new_state(b).with_mode(mode);
+    let mut st = policy.new_state(b).with_mode(mode).with_bf16_weights(bf16);
     policy.step(&mut st, &first)?;
     for _ in 0..policy.config().history {
         policy.step(&mut st, &next)?;
     }
-    median_ms(
-        || policy.step(&mut st, &next).map(drop).map_err(Into::into),
+    let c0 = process_cpu_ns();
+    let mut reps = 0usize;
+    let (ms, min) = quantiles_ms(
+        || {
+            reps += 1;
+            policy.step(&mut st, &next).map(drop).map_err(Into::into)
+        },
         budget,
         min_reps,
-    )
+    )?;
+    if let (true, Some(c0), Some(c1)) = (cpu, c0, process_cpu_ns()) {
+        eprintln!(
+            "  {} B={b} {mode:?}{}: cpu {:.3} ms/step (all threads, {reps} steps), min wall {min:.3} ms",
+            policy.config().arch.name(),
+            if bf16 { " bf16" } else { "" },
+            (c1 - c0) as f64 / 1e6 / reps as f64
+        );
+    }
+    Ok(ms)
 }
 
 fn twin_script() -> Option<PathBuf> {
@@ -218,10 +274,16 @@ fn torch_rows(py: &Path, case: &TorchCase, budget: f64, min_reps: usize) -> Resu
 }
 
 fn print_table(rows: &[Row]) {
-    let impls = ["crosta", "crosta-exact", "torch-window", "torch-cached"];
+    let impls = [
+        "crosta",
+        "crosta-bf16",
+        "crosta-exact",
+        "torch-window",
+        "torch-cached",
+    ];
     println!(
-        "{:<7} {:<10} {:>5} {:>12} {:>13} {:>13} {:>13}",
-        "arch", "config", "B", impls[0], impls[1], impls[2], impls[3]
+        "{:<7} {:<10} {:>5} {:>12} {:>12} {:>13} {:>13} {:>13}",
+        "arch", "config", "B", impls[0], impls[1], impls[2], impls[3], impls[4]
     );
     let mut keys: Vec<(String, String, usize)> = Vec::new();
     for r in rows {
@@ -237,14 +299,15 @@ fn print_table(rows: &[Row]) {
                 .map_or("-".to_string(), |r| format!("{:.3} ms", r.median_ms))
         };
         println!(
-            "{:<7} {:<10} {:>5} {:>12} {:>13} {:>13} {:>13}",
+            "{:<7} {:<10} {:>5} {:>12} {:>12} {:>13} {:>13} {:>13}",
             arch,
             config,
             b,
             cell(impls[0]),
             cell(impls[1]),
             cell(impls[2]),
-            cell(impls[3])
+            cell(impls[3]),
+            cell(impls[4])
         );
     }
 }
@@ -270,6 +333,27 @@ pub fn run(args: Args) -> Result<()> {
         args.batches.clone()
     };
     let (budget, min_reps) = if args.quick { (0.15, 3) } else { (0.6, 5) };
+    let budget = args.budget.unwrap_or(budget);
+    if !(budget.is_finite() && budget >= 0.0) {
+        bail!("--budget: expected seconds ≥ 0, got {budget}");
+    }
+    const IMPLS: [&str; 5] = [
+        "crosta",
+        "crosta-bf16",
+        "crosta-exact",
+        "torch-window",
+        "torch-cached",
+    ];
+    if let Some(bad) = args.impls.iter().find(|i| !IMPLS.contains(&i.as_str())) {
+        bail!(
+            "--impls: unknown impl '{bad}' (expected one of {})",
+            IMPLS.join(", ")
+        );
+    }
+    // crosta-bf16 (opt-in bf16 weights) only when asked for.
+    let want = |imp: &str| {
+        (args.impls.is_empty() && imp != "crosta-bf16") || args.impls.iter().any(|i| i == imp)
+    };
     let py = if args.no_torch {
         None
     } else {
@@ -320,14 +404,44 @@ pub fn run(args: Args) -> Result<()> {
                     median_ms: ms,
                 });
             };
-            push(
-                "crosta",
-                crosta_ms(policy.as_ref(), b, StepMode::Cached, budget, min_reps)?,
-            );
-            if exact {
+            if want("crosta") {
+                push(
+                    "crosta",
+                    crosta_ms(
+                        policy.as_ref(),
+                        b,
+                        StepMode::Cached,
+                        budget,
+                        min_reps,
+                        args.cpu,
+                    )?,
+                );
+            }
+            if arch.is_decoder() && want("crosta-bf16") {
+                push(
+                    "crosta-bf16",
+                    crosta_ms_with(
+                        policy.as_ref(),
+                        b,
+                        StepMode::Cached,
+                        true,
+                        budget,
+                        min_reps,
+                        args.cpu,
+                    )?,
+                );
+            }
+            if exact && want("crosta-exact") {
                 push(
                     "crosta-exact",
-                    crosta_ms(policy.as_ref(), b, StepMode::Exact, budget, min_reps)?,
+                    crosta_ms(
+                        policy.as_ref(),
+                        b,
+                        StepMode::Exact,
+                        budget,
+                        min_reps,
+                        args.cpu,
+                    )?,
                 );
             }
             torch_impls.push((b, recompute));
@@ -340,11 +454,13 @@ pub fn run(args: Args) -> Result<()> {
         // One twin call per impl set (torch-window only where recompute rows are timed).
         let mut groups: Vec<TorchCase> = Vec::new();
         for (b, window) in torch_impls {
-            let impls: Vec<&'static str> = if window {
-                vec!["torch-window", "torch-cached"]
-            } else {
-                vec!["torch-cached"]
-            };
+            let impls: Vec<&'static str> = ["torch-window", "torch-cached"]
+                .into_iter()
+                .filter(|&i| want(i) && (window || i != "torch-window"))
+                .collect();
+            if impls.is_empty() {
+                continue;
+            }
             match groups.iter_mut().find(|g| g.impls == impls) {
                 Some(g) => g.batches.push(b),
                 None => groups.push(TorchCase {

@@ -11,3 +11,4 @@ pub mod norm;
 pub mod packed;
 pub mod reduce;
 pub mod softmax;
+pub mod step_linear;

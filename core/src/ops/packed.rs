@@ -386,6 +386,11 @@ impl PackedMatrix {
         self.in_f
     }
 
+    /// The packed panels (`ceil(out/NR)` panels of `in × NR`), for crate-internal kernels.
+    pub(crate) fn panels(&self) -> &[f32] {
+        &self.data
+    }
+
     /// `out[rows×out] (+)= x[rows×in] · Wᵀ` on row-major slices, best available kernel.
     pub fn matmul_into(&self, x: &[f32], rows: usize, out: &mut [f32], accumulate: bool) {
         self.matmul_into_isa(detected_isa(), x, rows, out, accumulate, true);

@@ -1,0 +1,677 @@
+//! Inference linears on pre-packed weights for policy step mode: `y (+)= act(x · Wᵀ + b)`
+//! with the bias, activation and residual add fused into one pass, the output written with any
+//! row stride (straight into a token slot of a larger buffer), and the column panels split
+//! over the rayon pool even for a handful of rows.
+//!
+//! Why a separate path: at batch 1 a step multiplies 8–16 rows by ~90 MB of weights, so it is
+//! bound by streaming the weights from memory, not by flops; the generic GEMM entry points stay
+//! on one thread below 12 Mflop and re-dispatch per call. Here a [`PackedLinear`] keeps the
+//! weight as [`PackedMatrix`] panels (packed once when a step state is built), several
+//! same-input projections can be concatenated into one (fewer passes over the input and one
+//! dispatch), and both threads stream disjoint panel ranges.
+
+use crate::ops::activation::gelu_scalar;
+use crate::ops::packed::{detected_isa, panel_gemm, PackedMatrix, NR};
+use crate::threads::{in_worker, num_threads};
+use crate::Tensor;
+
+/// Depth of one cache block (a 32-column panel slice is then 32 KiB).
+const KC: usize = 256;
+/// Rows of one cache block (a multiple of the 12-row microkernel).
+const MC: usize = 144;
+/// Panels per cache group: 4 × 32 columns × 512 deep = 256 KiB of weights.
+const GROUP: usize = 4;
+/// Weight elements above which a product is split over threads whatever its row count
+/// (streaming 64 KiB of weights costs more than a dispatch).
+const PAR_MIN_WEIGHTS: usize = 1 << 14;
+/// Flops above which a product is split over threads.
+const PAR_MIN_FLOPS: usize = 1 << 21;
+
+/// Activation applied after the bias (before any residual add).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Epilogue {
+    /// Plain `x · Wᵀ + b`.
+    None,
+    /// GELU (exact erf form, as `ops::activation::gelu`).
+    Gelu,
+    /// max(·, 0).
+    Relu,
+}
+
+/// A `[out, in]` weight packed for the panel kernels, with its bias.
+#[derive(Clone, Debug)]
+pub struct PackedLinear {
+    out_f: usize,
+    in_f: usize,
+    w: Panels,
+    bias: Option<Vec<f32>>,
+}
+
+/// The weight panels, in f32 or bf16 (same layout: `ceil(out/NR)` panels of `in × NR`).
+#[derive(Clone, Debug)]
+enum Panels {
+    F32(PackedMatrix),
+    Bf16(Vec<u16>),
+}
+
+impl PackedLinear {
+    /// Packs PyTorch-layout `w` `[out, in]` and an optional bias `[out]`.
+    pub fn new(w: &Tensor, bias: Option<&Tensor>) -> PackedLinear {
+        Self::cat(&[(w, bias)])
+    }
+
+    /// One linear whose outputs are the concatenation of `parts` (same input width, in
+    /// order): e.g. q, k, v projections of the same tokens as one `[3d, d]` product.
+    /// A part without bias contributes zeros to the concatenated bias.
+    pub fn cat(parts: &[(&Tensor, Option<&Tensor>)]) -> PackedLinear {
+        assert!(!parts.is_empty(), "PackedLinear::cat: no parts");
+        let in_f = parts[0].0.shape().get(1).copied().unwrap_or(0);
+        let mut w = Vec::new();
+        let mut bias = Vec::new();
+        let any_bias = parts.iter().any(|p| p.1.is_some());
+        for (i, (pw, pb)) in parts.iter().enumerate() {
+            assert!(
+                pw.rank() == 2 && pw.dim(1) == in_f,
+                "PackedLinear::cat: part {i} weight {:?} is not [out, {in_f}]",
+                pw.shape()
+            );
+            w.extend_from_slice(pw.data());
+            match pb {
+                Some(b) => {
+                    assert_eq!(
+                        b.shape(),
+                        &[pw.dim(0)],
+                        "PackedLinear::cat: part {i} bias {:?} should be [{}]",
+                        b.shape(),
+                        pw.dim(0)
+                    );
+                    bias.extend_from_slice(b.data());
+                }
+                None => bias.resize(bias.len() + pw.dim(0), 0.0),
+            }
+        }
+        let out_f = w.len() / in_f.max(1);
+        PackedLinear {
+            out_f,
+            in_f,
+            w: Panels::F32(PackedMatrix::pack_nk(&w, out_f, in_f)),
+            bias: any_bias.then_some(bias),
+        }
+    }
+
+    /// The same layer with its weight rounded to bf16 (round to nearest even; bias and
+    /// activations stay f32, products accumulate in f32): half the bytes streamed per step.
+    /// Each weight moves by at most 2⁻⁸ relative.
+    pub fn to_bf16(&self) -> PackedLinear {
+        let w = match &self.w {
+            Panels::F32(p) => p.panels().iter().map(|&v| bf16_bits(v)).collect(),
+            Panels::Bf16(w) => w.clone(),
+        };
+        PackedLinear {
+            w: Panels::Bf16(w),
+            bias: self.bias.clone(),
+            ..*self
+        }
+    }
+
+    /// Whether the weight is held in bf16.
+    pub fn is_bf16(&self) -> bool {
+        matches!(self.w, Panels::Bf16(_))
+    }
+
+    /// Output features.
+    pub fn out_features(&self) -> usize {
+        self.out_f
+    }
+
+    /// Input features.
+    pub fn in_features(&self) -> usize {
+        self.in_f
+    }
+
+    /// `y = act(x · Wᵀ + b)` (or `y += act(…)` when `accumulate`) for `rows` rows of `x`
+    /// (row stride `in`); output row `i` is `y[i·ldy .. i·ldy + out]` (`ldy ≥ out`, other
+    /// elements untouched).
+    pub fn forward_into(
+        &self,
+        x: &[f32],
+        rows: usize,
+        y: &mut [f32],
+        ldy: usize,
+        act: Epilogue,
+        accumulate: bool,
+    ) {
+        let (n, k) = (self.out_features(), self.in_features());
+        assert!(
+            x.len() >= rows * k,
+            "PackedLinear: input has {} floats, expected {rows}×{k}",
+            x.len()
+        );
+        assert!(
+            ldy >= n && (rows == 0 || y.len() >= (rows - 1) * ldy + n),
+            "PackedLinear: output has {} floats for {rows} rows of {n} at stride {ldy}",
+            y.len()
+        );
+        if rows == 0 || n == 0 {
+            return;
+        }
+        let units = n.div_ceil(NR);
+        let threads = num_threads();
+        let parallel = threads > 1
+            && !in_worker()
+            && (k * n >= PAR_MIN_WEIGHTS || 2 * rows * k * n >= PAR_MIN_FLOPS);
+        // A few chunks per thread, so a descheduled thread's share can be taken over.
+        let chunks = if parallel { units.min(4 * threads) } else { 1 };
+        let xp = SendPtr(x.as_ptr());
+        let yp = SendPtr(y.as_mut_ptr());
+        let run = |c: usize| {
+            let (lo, hi) = (units * c / chunks, units * (c + 1) / chunks);
+            if lo < hi {
+                // SAFETY: chunks write disjoint column ranges [lo·NR, hi·NR) of y; the
+                // extents were checked above.
+                unsafe { self.columns(xp, rows, yp, ldy, lo, hi, act, accumulate) };
+            }
+        };
+        if chunks <= 1 {
+            run(0);
+        } else {
+            use rayon::prelude::*;
+            (0..chunks).into_par_iter().for_each(run);
+        }
+    }
+
+    /// [`Self::forward_into`] into a fresh `[rows, out]` vector.
+    pub fn forward(&self, x: &[f32], rows: usize, act: Epilogue) -> Vec<f32> {
+        let n = self.out_features();
+        let mut y = vec![0.0f32; rows * n];
+        self.forward_into(x, rows, &mut y, n, act, false);
+        y
+    }
+
+    /// Panels `lo..hi` (output columns `lo·NR .. min(hi·NR, out)`) of the product.
+    ///
+    /// # Safety
+    /// `x` covers `rows × in`, `y` covers `rows` rows at stride `ldy`; no other thread
+    /// touches these columns.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn columns(
+        &self,
+        x: SendPtr<*const f32>,
+        rows: usize,
+        y: SendPtr<*mut f32>,
+        ldy: usize,
+        lo: usize,
+        hi: usize,
+        act: Epilogue,
+        accumulate: bool,
+    ) {
+        let isa = detected_isa();
+        // Panel groups outermost: a group's weights (≤ 256 KiB) are read from memory once and
+        // stay in L2 while every row block passes over them (the weights of a policy step do
+        // not fit in cache, the activations do).
+        for g0 in (lo..hi).step_by(GROUP) {
+            let g1 = (g0 + GROUP).min(hi);
+            for i0 in (0..rows).step_by(MC) {
+                let mc = MC.min(rows - i0);
+                self.block(x, i0, mc, y, ldy, g0, g1, act, accumulate, isa);
+            }
+        }
+    }
+
+    /// Rows `i0..i0+mc` × panels `g0..g1` of the product, then the epilogue on that block.
+    ///
+    /// # Safety
+    /// As [`Self::columns`].
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn block(
+        &self,
+        x: SendPtr<*const f32>,
+        i0: usize,
+        mc: usize,
+        y: SendPtr<*mut f32>,
+        ldy: usize,
+        g0: usize,
+        g1: usize,
+        act: Epilogue,
+        accumulate: bool,
+        isa: crate::ops::packed::Isa,
+    ) {
+        let (n, k) = (self.out_features(), self.in_features());
+        let (j0, j1) = (g0 * NR, (g1 * NR).min(n));
+        let w = j1 - j0;
+        // With an activation and accumulate, the product goes to y first and the epilogue
+        // needs the old value: keep the block's old values aside.
+        let fused_acc = accumulate && (act != Epilogue::None);
+        let mut old = Vec::new();
+        if fused_acc {
+            old.reserve(mc * w);
+            for i in i0..i0 + mc {
+                old.extend_from_slice(std::slice::from_raw_parts(y.0.add(i * ldy + j0), w));
+            }
+        }
+        if k == 0 && !(accumulate && !fused_acc) {
+            for i in i0..i0 + mc {
+                std::slice::from_raw_parts_mut(y.0.add(i * ldy + j0), w).fill(0.0);
+            }
+        }
+        for k0 in (0..k).step_by(KC) {
+            let kc = KC.min(k - k0);
+            let acc = (accumulate && !fused_acc) || k0 > 0;
+            for pnl in g0..g1 {
+                let c0 = pnl * NR;
+                let (xa, ya, off) = (
+                    x.0.add(i0 * k + k0),
+                    y.0.add(i0 * ldy + c0),
+                    pnl * k * NR + k0 * NR,
+                );
+                match &self.w {
+                    Panels::F32(p) => panel_gemm(
+                        isa,
+                        xa,
+                        k,
+                        mc,
+                        kc,
+                        p.panels().as_ptr().add(off),
+                        NR,
+                        NR.min(n - c0),
+                        true,
+                        ya,
+                        ldy,
+                        acc,
+                    ),
+                    Panels::Bf16(w) => bf16_panel_gemm(
+                        isa,
+                        xa,
+                        k,
+                        mc,
+                        kc,
+                        w.as_ptr().add(off),
+                        NR.min(n - c0),
+                        ya,
+                        ldy,
+                        acc,
+                    ),
+                }
+            }
+        }
+        // Epilogue: bias, activation, residual (values still in cache).
+        for (r, i) in (i0..i0 + mc).enumerate() {
+            let row = std::slice::from_raw_parts_mut(y.0.add(i * ldy + j0), w);
+            if let Some(b) = &self.bias {
+                for (v, &bv) in row.iter_mut().zip(&b[j0..j1]) {
+                    *v += bv;
+                }
+            }
+            match act {
+                Epilogue::None => {}
+                Epilogue::Gelu => row.iter_mut().for_each(|v| *v = gelu_scalar(*v)),
+                Epilogue::Relu => row.iter_mut().for_each(|v| *v = v.max(0.0)),
+            }
+            if fused_acc {
+                for (v, &ov) in row.iter_mut().zip(&old[r * w..(r + 1) * w]) {
+                    *v += ov;
+                }
+            }
+        }
+    }
+}
+
+/// The bf16 bit pattern nearest to `v` (round to nearest even; weights are finite).
+fn bf16_bits(v: f32) -> u16 {
+    let u = v.to_bits();
+    if v.is_nan() {
+        return ((u >> 16) | 0x40) as u16;
+    }
+    ((u + 0x7FFF + ((u >> 16) & 1)) >> 16) as u16
+}
+
+/// The f32 value of bf16 bits.
+#[inline(always)]
+fn bf16_value(b: u16) -> f32 {
+    f32::from_bits((b as u32) << 16)
+}
+
+/// `c[..m, ..ncols] (+)= a[..m, ..k] · b` for one bf16 panel slice `b` (`k × NR`, row
+/// stride NR, readable to NR columns), products in f32.
+///
+/// # Safety
+/// Pointers cover the described ranges.
+#[allow(clippy::too_many_arguments)]
+unsafe fn bf16_panel_gemm(
+    isa: crate::ops::packed::Isa,
+    a: *const f32,
+    lda: usize,
+    m: usize,
+    k: usize,
+    b: *const u16,
+    ncols: usize,
+    c: *mut f32,
+    ldc: usize,
+    acc: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if isa == crate::ops::packed::Isa::Avx512 {
+        let blocks = m.div_ceil(12);
+        let rb = m.div_ceil(blocks.max(1));
+        let mut i = 0;
+        while i < m {
+            let r = rb.min(m - i);
+            bf16x86::panel(
+                r,
+                a.add(i * lda),
+                lda,
+                k,
+                b,
+                ncols,
+                c.add(i * ldc),
+                ldc,
+                acc,
+            );
+            i += r;
+        }
+        return;
+    }
+    let _ = isa;
+    for i in 0..m {
+        for j in 0..ncols {
+            let mut s = 0.0f32;
+            for p in 0..k {
+                s += *a.add(i * lda + p) * bf16_value(*b.add(p * NR + j));
+            }
+            let o = c.add(i * ldc + j);
+            *o = if acc { *o + s } else { s };
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod bf16x86 {
+    //! AVX-512F `R × 32` panel kernel reading bf16 weights (widened to f32 in registers).
+    use super::NR;
+    use std::arch::x86_64::*;
+
+    /// Dispatches `r` (1..=12) rows.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn panel(
+        r: usize,
+        a: *const f32,
+        lda: usize,
+        k: usize,
+        b: *const u16,
+        ncols: usize,
+        c: *mut f32,
+        ldc: usize,
+        acc: bool,
+    ) {
+        macro_rules! go {
+            ($($n:literal)*) => {
+                match r {
+                    $($n => mk::<$n>(a, lda, k, b, ncols, c, ldc, acc),)*
+                    _ => unreachable!(),
+                }
+            };
+        }
+        go!(1 2 3 4 5 6 7 8 9 10 11 12)
+    }
+
+    #[inline(always)]
+    fn mask16(n: usize) -> u16 {
+        if n >= 16 {
+            u16::MAX
+        } else {
+            ((1u32 << n) - 1) as u16
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn mk<const R: usize>(
+        a: *const f32,
+        lda: usize,
+        k: usize,
+        b: *const u16,
+        ncols: usize,
+        c: *mut f32,
+        ldc: usize,
+        acc: bool,
+    ) {
+        let mut c0 = [_mm512_setzero_ps(); R];
+        let mut c1 = [_mm512_setzero_ps(); R];
+        for p in 0..k {
+            let bp = b.add(p * NR);
+            let h0 = _mm256_loadu_si256(bp as *const __m256i);
+            let h1 = _mm256_loadu_si256(bp.add(16) as *const __m256i);
+            let b0 = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(h0)));
+            let b1 = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(h1)));
+            for i in 0..R {
+                let av = _mm512_set1_ps(*a.add(i * lda + p));
+                c0[i] = _mm512_fmadd_ps(av, b0, c0[i]);
+                c1[i] = _mm512_fmadd_ps(av, b1, c1[i]);
+            }
+        }
+        let (s0, s1) = (mask16(ncols), mask16(ncols.saturating_sub(16)));
+        for i in 0..R {
+            let cp = c.add(i * ldc);
+            let (mut v0, mut v1) = (c0[i], c1[i]);
+            if acc {
+                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(s0, cp));
+                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(s1, cp.add(16)));
+            }
+            _mm512_mask_storeu_ps(cp, s0, v0);
+            _mm512_mask_storeu_ps(cp.add(16), s1, v1);
+        }
+    }
+}
+
+/// Raw pointer that may cross threads (each thread writes a disjoint column range).
+#[derive(Clone, Copy)]
+struct SendPtr<T>(T);
+unsafe impl<T> Send for SendPtr<T> {}
+unsafe impl<T> Sync for SendPtr<T> {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::activation::gelu_f64;
+    use crate::rng::{normal_tensor, Rng};
+
+    /// The f64 oracle: `act(x Wᵀ + b)` (+ old when accumulating).
+    fn naive(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Epilogue) -> Vec<f64> {
+        let (rows, k, n) = (x.dim(0), x.dim(1), w.dim(0));
+        let mut out = vec![0.0f64; rows * n];
+        for i in 0..rows {
+            for j in 0..n {
+                let mut s: f64 = b.map_or(0.0, |b| b.data()[j] as f64);
+                for p in 0..k {
+                    s += x.data()[i * k + p] as f64 * w.data()[j * k + p] as f64;
+                }
+                out[i * n + j] = match act {
+                    Epilogue::None => s,
+                    Epilogue::Gelu => gelu_f64(s),
+                    Epilogue::Relu => s.max(0.0),
+                };
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn matches_naive_on_random_shapes() {
+        let mut rng = Rng::new(11);
+        // (rows, in, out): tiny, odd, several KC/MC blocks, parallel and sequential sizes.
+        let shapes = [
+            (1, 1, 1),
+            (1, 7, 33),
+            (3, 300, 65),
+            (8, 512, 512),
+            (13, 257, 31),
+            (16, 64, 1536),
+            (150, 70, 97),
+            (300, 520, 40),
+        ];
+        for (t, &(rows, k, n)) in shapes.iter().enumerate() {
+            let x = normal_tensor(&mut rng, &[rows, k], 0.0, 1.0);
+            let w = normal_tensor(&mut rng, &[n, k], 0.0, 0.1);
+            let b = normal_tensor(&mut rng, &[n], 0.0, 1.0);
+            for act in [Epilogue::None, Epilogue::Gelu, Epilogue::Relu] {
+                for (bias, acc, pad) in [(true, false, 0), (false, true, 5), (true, true, 3)] {
+                    let lin = PackedLinear::new(&w, bias.then_some(&b));
+                    let want = naive(&x, &w, bias.then_some(&b), act);
+                    let ldy = n + pad;
+                    let init: Vec<f32> = (0..rows * ldy).map(|i| (i % 7) as f32 - 3.0).collect();
+                    let mut y = init.clone();
+                    lin.forward_into(x.data(), rows, &mut y, ldy, act, acc);
+                    let tol = 1e-4 * (k as f64).sqrt().max(1.0);
+                    for i in 0..rows {
+                        for j in 0..ldy {
+                            let got = y[i * ldy + j] as f64;
+                            let old = init[i * ldy + j] as f64;
+                            let expect = if j >= n {
+                                old
+                            } else {
+                                want[i * n + j] + if acc { old } else { 0.0 }
+                            };
+                            assert!(
+                                (got - expect).abs() <= tol,
+                                "shape {t} {rows}x{k}x{n} {act:?} bias {bias} acc {acc}: [{i},{j}] {got} vs {expect}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// bf16 weights: equals the f32 product of the bf16-rounded weights (oracle), on the
+    /// AVX-512 and the portable path; and each weight moved by ≤ 2⁻⁸ relative.
+    #[test]
+    fn bf16_matches_naive_of_rounded_weights() {
+        let mut rng = Rng::new(21);
+        for &(rows, k, n) in &[(1, 5, 3), (8, 512, 96), (13, 300, 65), (150, 70, 40)] {
+            let x = normal_tensor(&mut rng, &[rows, k], 0.0, 1.0);
+            let w = normal_tensor(&mut rng, &[n, k], 0.0, 0.1);
+            let b = normal_tensor(&mut rng, &[n], 0.0, 1.0);
+            let wr = w.map(|v| bf16_value(bf16_bits(v)));
+            for (&a, &r) in w.data().iter().zip(wr.data()) {
+                assert!((a - r).abs() <= a.abs() * 2f32.powi(-8), "{a} → {r}");
+            }
+            let lin = PackedLinear::new(&w, Some(&b)).to_bf16();
+            assert!(lin.is_bf16());
+            let want = naive(&x, &wr, Some(&b), Epilogue::Gelu);
+            let y = lin.forward(x.data(), rows, Epilogue::Gelu);
+            let tol = 1e-4 * (k as f64).sqrt().max(1.0);
+            for (i, (&g, &e)) in y.iter().zip(&want).enumerate() {
+                assert!(
+                    (g as f64 - e).abs() <= tol,
+                    "{rows}x{k}x{n} [{i}] {g} vs {e}"
+                );
+            }
+            // Portable fallback on the same data.
+            if let Panels::Bf16(p) = &lin.w {
+                let mut out = vec![0.0f32; rows * n];
+                for pnl in 0..n.div_ceil(NR) {
+                    unsafe {
+                        bf16_panel_gemm(
+                            crate::ops::packed::Isa::Scalar,
+                            x.data().as_ptr(),
+                            k,
+                            rows,
+                            k,
+                            p.as_ptr().add(pnl * k * NR),
+                            NR.min(n - pnl * NR),
+                            out.as_mut_ptr().add(pnl * NR),
+                            n,
+                            false,
+                        )
+                    };
+                }
+                let want = naive(&x, &wr, None, Epilogue::None);
+                for (i, (&g, &e)) in out.iter().zip(&want).enumerate() {
+                    assert!((g as f64 - e).abs() <= tol, "scalar [{i}] {g} vs {e}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn cat_equals_separate_linears() {
+        let mut rng = Rng::new(5);
+        let x = normal_tensor(&mut rng, &[9, 40], 0.0, 1.0);
+        let w1 = normal_tensor(&mut rng, &[24, 40], 0.0, 0.2);
+        let w2 = normal_tensor(&mut rng, &[40, 40], 0.0, 0.2);
+        let b1 = normal_tensor(&mut rng, &[24], 0.0, 1.0);
+        let cat = PackedLinear::cat(&[(&w1, Some(&b1)), (&w2, None)]);
+        assert_eq!((cat.out_features(), cat.in_features()), (64, 40));
+        let y = cat.forward(x.data(), 9, Epilogue::None);
+        let y1 = naive(&x, &w1, Some(&b1), Epilogue::None);
+        let y2 = naive(&x, &w2, None, Epilogue::None);
+        for i in 0..9 {
+            for j in 0..64 {
+                let want = if j < 24 {
+                    y1[i * 24 + j]
+                } else {
+                    y2[i * 40 + j - 24]
+                };
+                assert!((y[i * 64 + j] as f64 - want).abs() < 1e-4, "[{i},{j}]");
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+    use crate::ops::matmul::gemm_slices;
+    use crate::rng::{normal_tensor, Rng};
+    use std::time::Instant;
+
+    /// Prints packed vs generic linear timings on the policy shapes (no assertions):
+    /// `cargo test --release -p crosta-core step_linear_timings -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn step_linear_timings() {
+        let mut rng = Rng::new(1);
+        for &(rows, k, n, copies) in &[
+            (8, 512, 512, 40),
+            (8, 512, 2048, 10),
+            (16, 512, 1536, 13),
+            (512, 512, 512, 2),
+            (512, 512, 2048, 1),
+            (1024, 512, 1536, 1),
+        ] {
+            let x = normal_tensor(&mut rng, &[rows, k], 0.0, 1.0);
+            // Distinct weight copies so B = 1 shapes stream from memory as in a step.
+            let ws: Vec<Tensor> = (0..copies)
+                .map(|_| normal_tensor(&mut rng, &[n, k], 0.0, 0.1))
+                .collect();
+            let lins: Vec<PackedLinear> = ws.iter().map(|w| PackedLinear::new(w, None)).collect();
+            let mut y = vec![0.0f32; rows * n];
+            let time = |f: &mut dyn FnMut()| {
+                let mut best = f64::MAX;
+                for _ in 0..15 {
+                    let t0 = Instant::now();
+                    f();
+                    best = best.min(t0.elapsed().as_secs_f64());
+                }
+                best / copies as f64 * 1e6
+            };
+            let tp = time(&mut || {
+                for l in &lins {
+                    l.forward_into(x.data(), rows, &mut y, n, Epilogue::None, false);
+                }
+            });
+            let tg = time(&mut || {
+                for w in &ws {
+                    gemm_slices(&mut y, x.data(), w.data(), rows, k, n, false, true, false);
+                }
+            });
+            let gf = |us: f64| 2.0 * (rows * k * n) as f64 / us / 1e3;
+            eprintln!(
+                "{rows}x{k}x{n}: packed {tp:.1} us ({:.1} GF/s, {:.1} GB/s)  generic {tg:.1} us ({:.1} GF/s)",
+                gf(tp),
+                (k * n * 4) as f64 / tp / 1e3,
+                gf(tg)
+            );
+        }
+    }
+}
