@@ -8,6 +8,7 @@ pub mod attention;
 pub mod error;
 pub mod ops;
 pub mod rng;
+pub(crate) mod simd;
 pub mod spec;
 pub mod tensor;
 pub mod threads;

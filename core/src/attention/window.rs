@@ -5,11 +5,13 @@
 //! |W(t)|·N keys with scale 1/√dk. Keys/values are used as given: any time (lag) embedding is
 //! added by the caller before projection. Self-attention is the case N = M with k, v computed
 //! from the decoder tokens (the current step's M tokens included, no intra-step mask).
-//! The forward pass is an online softmax over one N-key block per step (only an M×N tile of
-//! scores exists at a time) and keeps the row log-sum-exp for the backward pass.
+//! Sequence mode runs per (batch, head) over blocks of k+1 query steps: the block's scores
+//! against its whole key range are one small GEMM, masked to each row's window by a softmax
+//! over the window's columns only; the forward keeps the row log-sum-exp, and the backward
+//! recomputes P from it and is five GEMMs per block (see `window_attention_backward`).
 
 use super::fast::{self, gemm_segs, softmax_scaled, Seg};
-use super::kernels::{axpy, dot, go_parallel, simd};
+use super::kernels::{dot, go_parallel, simd};
 use crate::ops::fastmath::exp_f32;
 use crate::Tensor;
 use rayon::prelude::*;
@@ -51,54 +53,55 @@ fn read(op: &str, q: &Tensor, k: &Tensor, v: &Tensor) -> Dims {
     }
 }
 
-/// Online-softmax attention of the rows of `q` `[M,dk]` over `nblocks` key/value blocks
-/// (`block(i)` gives keys `[N,dk]` and values `[N,dv]`); writes out `[M,dv]` and lse `[M]`.
-#[allow(clippy::too_many_arguments)]
+/// Query steps per block of the blocked kernels: all of a window's keys fit one block's key
+/// range, which spans at most `history + block` steps.
+fn query_block(tl: usize, history: usize) -> usize {
+    (history + 1).min(tl).max(1)
+}
+
+/// Key steps `[lo(t), t]` of query step `t` as columns `[c0, c1)` of a block whose keys start
+/// at step `kl`.
 #[inline(always)]
-fn attend<'a>(
-    q: &[f32],
-    m: usize,
-    n: usize,
-    dk: usize,
-    dv: usize,
-    scale: f32,
-    nblocks: usize,
-    block: impl Fn(usize) -> (&'a [f32], &'a [f32]),
-    out: &mut [f32],
-    lse: &mut [f32],
-    sc: &mut [f32],
-) {
-    for i in 0..m {
-        let qi = &q[i * dk..(i + 1) * dk];
-        let acc = &mut out[i * dv..(i + 1) * dv];
-        acc.fill(0.0);
-        let (mut mx, mut l) = (f32::NEG_INFINITY, 0.0f32);
-        for bi in 0..nblocks {
-            let (kb, vb) = block(bi);
-            let mut bm = f32::NEG_INFINITY;
-            for j in 0..n {
-                sc[j] = scale * dot(qi, &kb[j * dk..(j + 1) * dk]);
-                bm = bm.max(sc[j]);
-            }
-            if bm > mx {
-                let f = exp_f32(mx - bm);
-                l *= f;
-                acc.iter_mut().for_each(|x| *x *= f);
-                mx = bm;
-            }
-            // Exponentials in their own pass so they vectorize.
-            for x in sc[..n].iter_mut() {
-                *x = exp_f32(*x - mx);
-            }
-            for j in 0..n {
-                l += sc[j];
-                axpy(acc, sc[j], &vb[j * dv..(j + 1) * dv]);
-            }
+fn window_cols(t: usize, history: usize, kl: usize, n: usize) -> (usize, usize) {
+    ((t.saturating_sub(history) - kl) * n, (t + 1 - kl) * n)
+}
+
+/// Scratch of one (batch, head) pass: scores, their gradient, a transpose and K/Vᵀ.
+struct Scratch {
+    sc: Vec<f32>,
+    dp: Vec<f32>,
+    tr: Vec<f32>,
+    kt: Vec<f32>,
+}
+
+impl Scratch {
+    fn new(tl: usize, history: usize, m: usize, n: usize, dk: usize, dv: usize) -> Scratch {
+        let tb = query_block(tl, history);
+        let (rows, keys) = (tb * m, (tb + history.min(tl)) * n);
+        Scratch {
+            sc: vec![0.0; rows * keys],
+            dp: vec![0.0; rows * keys],
+            tr: vec![0.0; rows * keys],
+            kt: vec![0.0; dk.max(dv) * keys],
         }
-        let inv = 1.0 / l;
-        acc.iter_mut().for_each(|x| *x *= inv);
-        lse[i] = mx + l.ln();
     }
+}
+
+/// Scores of one query block: `sc[rows×nk] = q_blk · k_blkᵀ` (unscaled).
+#[inline(always)]
+fn block_scores(
+    sc: &mut [f32],
+    kt: &mut [f32],
+    q_blk: &[f32],
+    k_blk: &[f32],
+    rows: usize,
+    nk: usize,
+    dk: usize,
+) {
+    fast::transpose(&mut kt[..dk * nk], k_blk, nk, dk);
+    let sc = &mut sc[..rows * nk];
+    sc.fill(0.0);
+    fast::gemm(sc, q_blk, &kt[..dk * nk], rows, dk, nk);
 }
 
 /// Windowed attention forward (history `k`): returns out `[B,H,T,M,dv]` and lse `[B,H,T,M]`.
@@ -121,31 +124,55 @@ pub fn window_attention_forward(
     let scale = 1.0 / (dk as f32).sqrt();
     let mut out = vec![0.0f32; b * h * tl * m * dv];
     let mut lse = vec![0.0f32; b * h * tl * m];
+    // Per (batch, head), blocks of query steps: S = Q Kᵀ as one GEMM over the block's key range,
+    // a softmax over each row's window columns (zeros outside), then O = P V as one GEMM.
+    let tb = query_block(tl, history);
     let f = |i: usize, o: &mut [f32], ls: &mut [f32]| {
-        let qb = &q.data()[i * tl * m * dk..];
+        let qb = &q.data()[i * tl * m * dk..(i + 1) * tl * m * dk];
         let kb = &k.data()[i * tl * n * dk..(i + 1) * tl * n * dk];
         let vb = &v.data()[i * tl * n * dv..(i + 1) * tl * n * dv];
-        let mut sc = vec![0.0f32; n];
-        for t in 0..tl {
-            let lo = t.saturating_sub(history);
-            attend(
-                &qb[t * m * dk..(t + 1) * m * dk],
-                m,
-                n,
+        let mut w = Scratch::new(tl, history, m, n, dk, dv);
+        for t0 in (0..tl).step_by(tb) {
+            let t1 = (t0 + tb).min(tl);
+            let kl = t0.saturating_sub(history);
+            let (rows, nk) = ((t1 - t0) * m, (t1 - kl) * n);
+            let q_blk = &qb[t0 * m * dk..t1 * m * dk];
+            block_scores(
+                &mut w.sc,
+                &mut w.kt,
+                q_blk,
+                &kb[kl * n * dk..t1 * n * dk],
+                rows,
+                nk,
                 dk,
+            );
+            for t in t0..t1 {
+                let (c0, c1) = window_cols(t, history, kl, n);
+                for r in 0..m {
+                    let row_i = (t - t0) * m + r;
+                    let row = &mut w.sc[row_i * nk..(row_i + 1) * nk];
+                    let seg = &mut row[c0..c1];
+                    let mx = seg.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    for x in seg.iter_mut() {
+                        *x = exp_f32(scale * (*x - mx));
+                    }
+                    let l: f32 = seg.iter().sum();
+                    let inv = 1.0 / l;
+                    seg.iter_mut().for_each(|x| *x *= inv);
+                    ls[t * m + r] = scale * mx + l.ln();
+                    row[..c0].fill(0.0);
+                    row[c1..].fill(0.0);
+                }
+            }
+            let ob = &mut o[t0 * m * dv..t1 * m * dv];
+            ob.fill(0.0);
+            fast::gemm(
+                ob,
+                &w.sc[..rows * nk],
+                &vb[kl * n * dv..t1 * n * dv],
+                rows,
+                nk,
                 dv,
-                scale,
-                t + 1 - lo,
-                |bi| {
-                    let tau = lo + bi;
-                    (
-                        &kb[tau * n * dk..(tau + 1) * n * dk],
-                        &vb[tau * n * dv..(tau + 1) * n * dv],
-                    )
-                },
-                &mut o[t * m * dv..(t + 1) * m * dv],
-                &mut ls[t * m..(t + 1) * m],
-                &mut sc,
             );
         }
     };
@@ -204,6 +231,9 @@ pub fn window_attention_backward(
     let mut dq = vec![0.0f32; q.numel()];
     let mut dkk = vec![0.0f32; k.numel()];
     let mut dvv = vec![0.0f32; v.numel()];
+    // Per (batch, head) and query block, with P recomputed from the saved row log-sum-exp:
+    // dP = dO Vᵀ, dS = P ∘ (dP − rowsum(dO ∘ O)) / √dk, dQ = dS K, dK += dSᵀ Q, dV += Pᵀ dO.
+    let tb = query_block(tl, history);
     let f = |i: usize, gq: &mut [f32], gk: &mut [f32], gv: &mut [f32]| {
         let qb = &q.data()[i * tl * m * dk..(i + 1) * tl * m * dk];
         let kb = &k.data()[i * tl * n * dk..(i + 1) * tl * n * dk];
@@ -211,38 +241,58 @@ pub fn window_attention_backward(
         let ob = &out.data()[i * tl * m * dv..(i + 1) * tl * m * dv];
         let gob = &dout.data()[i * tl * m * dv..(i + 1) * tl * m * dv];
         let lb = &lse.data()[i * tl * m..(i + 1) * tl * m];
-        let mut probs = vec![0.0f32; tl * n];
-        for t in 0..tl {
-            for r in 0..m {
-                let row = t * m + r;
-                let qi = &qb[row * dk..(row + 1) * dk];
-                let doi = &gob[row * dv..(row + 1) * dv];
-                // D = rowsum(dO ∘ O) = Σ_j p_j (dO · v_j).
-                let dd = dot(doi, &ob[row * dv..(row + 1) * dv]);
-                let l = lb[row];
-                let dqi = &mut gq[row * dk..(row + 1) * dk];
-                // Probabilities of the whole window first (the exponentials vectorize).
-                let key0 = t.saturating_sub(history) * n;
-                let nkeys = (t + 1) * n - key0;
-                for (x, key) in probs[..nkeys].iter_mut().zip(key0..) {
-                    *x = scale * dot(qi, &kb[key * dk..(key + 1) * dk]) - l;
-                }
-                for x in probs[..nkeys].iter_mut() {
-                    *x = exp_f32(*x);
-                }
-                for tau in t.saturating_sub(history)..=t {
-                    for j in 0..n {
-                        let key = tau * n + j;
-                        let kj = &kb[key * dk..(key + 1) * dk];
-                        let p = probs[key - key0];
-                        axpy(&mut gv[key * dv..(key + 1) * dv], p, doi);
-                        let dp = dot(doi, &vb[key * dv..(key + 1) * dv]);
-                        let dsc = p * (dp - dd) * scale;
-                        axpy(dqi, dsc, kj);
-                        axpy(&mut gk[key * dk..(key + 1) * dk], dsc, qi);
+        let mut w = Scratch::new(tl, history, m, n, dk, dv);
+        for t0 in (0..tl).step_by(tb) {
+            let t1 = (t0 + tb).min(tl);
+            let kl = t0.saturating_sub(history);
+            let (rows, nk) = ((t1 - t0) * m, (t1 - kl) * n);
+            let q_blk = &qb[t0 * m * dk..t1 * m * dk];
+            let k_blk = &kb[kl * n * dk..t1 * n * dk];
+            let do_blk = &gob[t0 * m * dv..t1 * m * dv];
+            block_scores(&mut w.sc, &mut w.kt, q_blk, k_blk, rows, nk, dk);
+            // dP = dO · Vᵀ.
+            fast::transpose(&mut w.kt[..dv * nk], &vb[kl * n * dv..t1 * n * dv], nk, dv);
+            let dp = &mut w.dp[..rows * nk];
+            dp.fill(0.0);
+            fast::gemm(dp, do_blk, &w.kt[..dv * nk], rows, dv, nk);
+            for t in t0..t1 {
+                let (c0, c1) = window_cols(t, history, kl, n);
+                for r in 0..m {
+                    let row_i = (t - t0) * m + r;
+                    let gi = t * m + r;
+                    let dd = dot(&gob[gi * dv..(gi + 1) * dv], &ob[gi * dv..(gi + 1) * dv]);
+                    let l = lb[gi];
+                    let p_row = &mut w.sc[row_i * nk..(row_i + 1) * nk];
+                    let dp_row = &mut dp[row_i * nk..(row_i + 1) * nk];
+                    for (x, g) in p_row[c0..c1].iter_mut().zip(&mut dp_row[c0..c1]) {
+                        *x = exp_f32(scale * *x - l);
+                        *g = *x * (*g - dd) * scale;
                     }
+                    p_row[..c0].fill(0.0);
+                    p_row[c1..].fill(0.0);
+                    dp_row[..c0].fill(0.0);
+                    dp_row[c1..].fill(0.0);
                 }
             }
+            fast::gemm(&mut gq[t0 * m * dk..t1 * m * dk], dp, k_blk, rows, nk, dk);
+            fast::transpose(&mut w.tr[..nk * rows], dp, rows, nk);
+            fast::gemm(
+                &mut gk[kl * n * dk..t1 * n * dk],
+                &w.tr[..nk * rows],
+                q_blk,
+                nk,
+                rows,
+                dk,
+            );
+            fast::transpose(&mut w.tr[..nk * rows], &w.sc[..rows * nk], rows, nk);
+            fast::gemm(
+                &mut gv[kl * n * dv..t1 * n * dv],
+                &w.tr[..nk * rows],
+                do_blk,
+                nk,
+                rows,
+                dv,
+            );
         }
     };
     let (cq, ck, cv) = (
@@ -531,6 +581,104 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    /// The textbook per-row backward in f64 (the oracle of the blocked GEMM backward).
+    fn backward_naive(
+        q: &Tensor,
+        kk: &Tensor,
+        v: &Tensor,
+        history: usize,
+        dout: &Tensor,
+    ) -> [Vec<f64>; 3] {
+        let Dims {
+            b,
+            h,
+            t: tl,
+            m,
+            n,
+            dk,
+            dv,
+        } = read("backward_naive", q, kk, v);
+        let scale = 1.0 / (dk as f64).sqrt();
+        let (qd, kd, vd, gd) = (q.data(), kk.data(), v.data(), dout.data());
+        let (mut dq, mut dkk, mut dvv) = (
+            vec![0.0f64; q.numel()],
+            vec![0.0f64; kk.numel()],
+            vec![0.0f64; v.numel()],
+        );
+        for bh in 0..b * h {
+            for t in 0..tl {
+                let keys: Vec<usize> = (t.saturating_sub(history) * n..(t + 1) * n)
+                    .map(|j| bh * tl * n + j)
+                    .collect();
+                for i in 0..m {
+                    let row = (bh * tl + t) * m + i;
+                    let qi = &qd[row * dk..(row + 1) * dk];
+                    let gi = &gd[row * dv..(row + 1) * dv];
+                    let dotf = |a: &[f32], b: &[f32]| -> f64 {
+                        a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum()
+                    };
+                    let sc: Vec<f64> = keys
+                        .iter()
+                        .map(|&j| scale * dotf(qi, &kd[j * dk..(j + 1) * dk]))
+                        .collect();
+                    let mx = sc.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    let z: f64 = sc.iter().map(|x| (x - mx).exp()).sum();
+                    let p: Vec<f64> = sc.iter().map(|x| (x - mx).exp() / z).collect();
+                    let dp: Vec<f64> = keys
+                        .iter()
+                        .map(|&j| dotf(gi, &vd[j * dv..(j + 1) * dv]))
+                        .collect();
+                    let dd: f64 = p.iter().zip(&dp).map(|(a, b)| a * b).sum();
+                    for (c, &j) in keys.iter().enumerate() {
+                        let ds = p[c] * (dp[c] - dd) * scale;
+                        for e in 0..dv {
+                            dvv[j * dv + e] += p[c] * gi[e] as f64;
+                        }
+                        for e in 0..dk {
+                            dq[row * dk + e] += ds * kd[j * dk + e] as f64;
+                            dkk[j * dk + e] += ds * qi[e] as f64;
+                        }
+                    }
+                }
+            }
+        }
+        [dq, dkk, dvv]
+    }
+
+    /// The blocked backward equals the per-row f64 backward on random shapes: several blocks
+    /// (history < T − 1), k = 0, windows not yet full, single tokens.
+    #[test]
+    fn backward_matches_naive() {
+        for (ci, &(b, h, t, m, n, dk, dv, k)) in CASES.iter().enumerate() {
+            let s = 900 + 10 * ci as u64;
+            let (q, kk, v, w) = (
+                rand(&[b, h, t, m, dk], s),
+                rand(&[b, h, t, n, dk], s + 1),
+                rand(&[b, h, t, n, dv], s + 2),
+                rand(&[b, h, t, m, dv], s + 3),
+            );
+            let (o, lse) = window_attention_forward(&q, &kk, &v, k);
+            let (dq, dk_, dv_) = window_attention_backward(&q, &kk, &v, k, &o, &lse, &w);
+            let want = backward_naive(&q, &kk, &v, k, &w);
+            for (name, got, want) in [
+                ("dq", &dq, &want[0]),
+                ("dk", &dk_, &want[1]),
+                ("dv", &dv_, &want[2]),
+            ] {
+                let scale = want.iter().fold(1e-6f64, |a, x| a.max(x.abs()));
+                let err = got
+                    .data()
+                    .iter()
+                    .zip(want.iter())
+                    .fold(0.0f64, |a, (&g, &w)| a.max((g as f64 - w).abs()));
+                assert!(
+                    err <= 2e-5 * scale,
+                    "case {ci} {name}: max err {err:e} (scale {scale:e})"
+                );
             }
         }
     }

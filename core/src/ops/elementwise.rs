@@ -1,6 +1,7 @@
 //! Elementwise kernels: NumPy-style broadcasting binary ops (add, sub, mul, div), scalar ops,
 //! unary maps, and `reduce_to_shape` (summing a broadcast gradient back to an input's shape).
 
+use crate::simd::has_avx512;
 use crate::tensor::MAX_RANK;
 use crate::threads;
 use crate::Tensor;
@@ -234,14 +235,56 @@ fn go_parallel(n: usize) -> bool {
 /// `f` applied to every element, split over the rayon pool for large tensors (for costly `f`
 /// such as GELU; results are identical to the sequential map).
 pub fn map_par(t: &Tensor, f: impl Fn(f32) -> f32 + Sync + Send) -> Tensor {
-    if !go_parallel(t.numel()) {
-        return t.map(f);
-    }
     let mut out = vec![0.0f32; t.numel()];
-    out.par_chunks_mut(PAR_CHUNK)
-        .zip(t.data().par_chunks(PAR_CHUNK))
-        .for_each(|(o, x)| o.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x)));
+    let run = |o: &mut [f32], x: &[f32]| map_loop(o, x, &f);
+    if go_parallel(t.numel()) {
+        out.par_chunks_mut(PAR_CHUNK)
+            .zip(t.data().par_chunks(PAR_CHUNK))
+            .for_each(|(o, x)| run(o, x));
+    } else {
+        run(&mut out, t.data());
+    }
     Tensor::from_vec(out, t.shape())
+}
+
+/// `o[i] = f(x[i])`, compiled with AVX-512 when the CPU has it: maps built on `fastmath`
+/// (exp, erf: GELU and its gradient) then vectorize 16 wide with native rounding instead of
+/// calling libm's `floorf` per element.
+#[inline(always)]
+fn map_loop<F: Fn(f32) -> f32>(o: &mut [f32], x: &[f32], f: &F) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        unsafe fn fast<F: Fn(f32) -> f32>(o: &mut [f32], x: &[f32], f: &F) {
+            o.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x));
+        }
+        if has_avx512() {
+            // SAFETY: AVX-512F was detected on this CPU.
+            return unsafe { fast(o, x, f) };
+        }
+    }
+    o.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x));
+}
+
+/// `o[i] = f(x[i], y[i])`, compiled as [`map_loop`].
+#[inline(always)]
+fn zip_loop<F: Fn(f32, f32) -> f32>(o: &mut [f32], x: &[f32], y: &[f32], f: &F) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        unsafe fn fast<F: Fn(f32, f32) -> f32>(o: &mut [f32], x: &[f32], y: &[f32], f: &F) {
+            for ((o, &x), &y) in o.iter_mut().zip(x).zip(y) {
+                *o = f(x, y);
+            }
+        }
+        if has_avx512() {
+            // SAFETY: AVX-512F was detected on this CPU.
+            return unsafe { fast(o, x, y, f) };
+        }
+    }
+    for ((o, &x), &y) in o.iter_mut().zip(x).zip(y) {
+        *o = f(x, y);
+    }
 }
 
 /// `f(a, b)` over two equal-shaped tensors (no broadcasting), parallel as [`map_par`].
@@ -254,11 +297,7 @@ pub fn zip_map_par(a: &Tensor, b: &Tensor, f: impl Fn(f32, f32) -> f32 + Sync + 
         b.shape()
     );
     let mut out = vec![0.0f32; a.numel()];
-    let run = |o: &mut [f32], x: &[f32], y: &[f32]| {
-        for ((o, &x), &y) in o.iter_mut().zip(x).zip(y) {
-            *o = f(x, y);
-        }
-    };
+    let run = |o: &mut [f32], x: &[f32], y: &[f32]| zip_loop(o, x, y, &f);
     if go_parallel(a.numel()) {
         out.par_chunks_mut(PAR_CHUNK)
             .zip(a.data().par_chunks(PAR_CHUNK))
