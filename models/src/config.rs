@@ -130,12 +130,15 @@ impl ModelConfig {
         .normalized()
     }
 
-    /// The CI configuration: d 128, 2 layers, 4 heads, k 15, hidden 128.
+    /// The CI configuration: d 128, 2 layers, 4 heads, k 15, hidden 128, 3 exteroceptive tokens
+    /// (N = 4 state tokens per step in state mode: the per-step cost of K/V/S projections and of
+    /// cross-attention scales with N; 3 tokens fit as well as 15 on the planar tasks).
     pub fn small(arch: Arch) -> ModelConfig {
         ModelConfig {
             d_model: 128,
             n_layers: 2,
             n_heads: 4,
+            n_extero_tokens: 3,
             cnn_channels: 32,
             rnn_hidden: 128,
             ..ModelConfig::paper(arch)

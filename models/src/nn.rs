@@ -39,9 +39,12 @@ impl Builder<'_> {
         }
     }
 
-    /// A learned embedding-like tensor `name` with N(0, 0.02²) entries.
+    /// A learned embedding-like tensor `name` with N(0, 1) entries.
     pub fn embedding(&mut self, name: &str, shape: &[usize]) -> ParamId {
-        let t = normal_tensor(&mut self.rng, shape, 0.0, 0.02);
+        // PyTorch's `nn.Embedding` default. With GPT-style N(0, 0.02²) the M decoder tokens
+        // (one shared proprio projection + a per-joint embedding) start nearly identical and the
+        // demo models fit 10–20% slower (loss at 400 steps: sta 0.0995 → 0.0823).
+        let t = normal_tensor(&mut self.rng, shape, 0.0, 1.0);
         self.store.add(name, t)
     }
 

@@ -38,7 +38,8 @@ pub struct DemoArgs {
     /// Demonstration episodes per task (default 1000; 200 with --quick).
     #[arg(long)]
     pub episodes: Option<usize>,
-    /// Training steps per (task, arch) (default 1100, sized to the 15-minute budget; 200 with --quick).
+    /// Training steps per (task, arch), for every task (default: 3000 on the history task and 2000
+    /// on the others, sized to the 15-minute budget; 400 with --quick).
     #[arg(long)]
     pub steps: Option<usize>,
     /// Evaluation episodes per (task, arch) on held-out seeds (default 100; 20 with --quick).
@@ -47,6 +48,11 @@ pub struct DemoArgs {
     /// Learning rate for the small demo models.
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f32,
+    /// Train every architecture with temporal masking (the trainer's default for sta). Off in the
+    /// demo: within its short budget masking costs sta most of its success (measured on
+    /// planar-recall, 1500 steps: 11% success unmasked vs 0% masked; see README).
+    #[arg(long)]
+    pub temporal_mask: bool,
     /// Seed for collection, initialisation and training.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -57,21 +63,39 @@ pub struct DemoArgs {
 
 struct Budget {
     episodes: usize,
+    /// Training steps on the history task.
+    history_steps: usize,
+    /// Training steps on every other task.
     steps: usize,
     eval_episodes: usize,
 }
 
+impl Budget {
+    /// Training steps per architecture on a task of `kind` (`history` or `precision`).
+    fn steps_for(&self, kind: &str) -> usize {
+        if kind == "history" {
+            self.history_steps
+        } else {
+            self.steps
+        }
+    }
+}
+
 fn budget(a: &DemoArgs) -> Budget {
     // Sized to the budgets on 2 cores (default ≤ 15 min, quick ≤ 3 min) at today's speeds.
-    // Training dominates: inside the demo sta ≈ 9, xattn ≈ 6.6, nohist ≈ 12 steps/s on the
-    // idle 2-core machine ⇒ ≈ 0.69 s per step count over the 2 tasks × 3 archs.
-    let (e, s, v) = if a.quick {
-        (200, 200, 20)
+    // Training dominates: sta ≈ 20, xattn ≈ 19, nohist ≈ 25 steps/s on the idle 2-core machine
+    // (small config) ⇒ ≈ 0.14 s per step count over the 3 archs of one task; collection and
+    // evaluation take ≈ 1 minute. The history task gets the larger share: it is the one whose
+    // result depends on history, and its success kept rising with steps (sta 11% at 1500, 39%
+    // at 3000 steps in the measurements behind these budgets).
+    let (e, hs, s, v) = if a.quick {
+        (200, 400, 400, 20)
     } else {
-        (1000, 1100, 100)
+        (1000, 3000, 2000, 100)
     };
     Budget {
         episodes: a.episodes.unwrap_or(e),
+        history_steps: a.steps.unwrap_or(hs),
         steps: a.steps.unwrap_or(s),
         eval_episodes: a.eval_episodes.unwrap_or(v),
     }
@@ -148,27 +172,29 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         eprintln!("   expert on held-out seeds: {:.0}%", 100.0 * expert_rate);
         let mut policies = BTreeMap::new();
         let mut task_bars = vec![("expert".to_string(), expert_rate)];
+        let steps = b.steps_for(&kind);
         for &arch in &archs {
             // 3. Train (small config).
             let name = arch.name();
             let run_dir = args.out.join("runs").join(format!("{task}-{name}"));
             stage(&format!(
                 "{task}: training {name} (small config, {} steps)",
-                b.steps
+                steps
             ));
             let cfg = ModelConfig::small(arch);
             let policy = build_policy(&cfg, ds.spec(), args.seed)
                 .with_context(|| format!("building {name}"))?;
             let tcfg = TrainConfig {
-                steps: b.steps,
+                steps: steps,
                 lr: args.lr,
-                warmup: (b.steps / 20).max(1),
+                warmup: (steps / 20).max(1),
                 cosine: true,
                 min_lr: args.lr * 0.05,
                 seed: args.seed,
-                ckpt_every: b.steps.max(1),
-                val_every: b.steps.max(1),
-                log_every: (b.steps / 60).max(1),
+                ckpt_every: steps.max(1),
+                val_every: steps.max(1),
+                log_every: (steps / 60).max(1),
+                temporal_mask: Some(args.temporal_mask),
                 ..TrainConfig::default()
             };
             if run_dir.exists() {
@@ -248,8 +274,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         "tasks": results,
         "runs": rows,
         "settings": {
-            "quick": args.quick, "episodes": b.episodes, "train_steps": b.steps,
-            "eval_episodes": b.eval_episodes, "lr": args.lr, "seed": args.seed,
+            "quick": args.quick, "episodes": b.episodes, "train_steps": b.steps, "history_train_steps": b.history_steps,
+            "eval_episodes": b.eval_episodes, "lr": args.lr, "seed": args.seed, "temporal_mask": args.temporal_mask,
             "config": "small", "threads": rayon::current_num_threads(),
         },
         "total_seconds": total_s,
@@ -296,8 +322,11 @@ fn markdown_report(r: &Value, archs: &[Arch]) -> String {
     let st = &r["settings"];
     s.push_str(&format!(
         "Embedded planar tasks, state observations; {} demonstrations per task (with perturbations), \
-         small config, {} training steps, {} held-out evaluation episodes per cell, {} threads. Total {:.0} s.\n\n",
-        st["episodes"], st["train_steps"], st["eval_episodes"], st["threads"], r["total_seconds"].as_f64().unwrap_or(0.0)
+         small config, {} training steps on the history task and {} on the others (temporal masking {}), \
+         {} held-out evaluation episodes per cell, {} threads. Total {:.0} s.\n\n",
+        st["episodes"], st["history_train_steps"], st["train_steps"],
+        if st["temporal_mask"].as_bool().unwrap_or(false) { "on" } else { "off" },
+        st["eval_episodes"], st["threads"], r["total_seconds"].as_f64().unwrap_or(0.0)
     ));
     s.push_str("## Success rate (held-out seeds)\n\n| task | kind | expert |");
     for a in archs {
