@@ -21,11 +21,13 @@ const KC: usize = 256;
 const MC: usize = 144;
 /// Panels per cache group: 4 × 32 columns × 512 deep = 256 KiB of weights.
 const GROUP: usize = 4;
-/// Weight elements above which a product is split over threads whatever its row count
-/// (streaming 64 KiB of weights costs more than a dispatch).
-const PAR_MIN_WEIGHTS: usize = 1 << 14;
-/// Flops above which a product is split over threads.
-const PAR_MIN_FLOPS: usize = 1 << 21;
+/// Weight elements above which a product is split over threads whatever its row count: at
+/// B = 1 the paper config (512×512 and up) is bandwidth-bound and gains from both cores'
+/// streams, while the small config's 128-wide layers lost 2× to fork-join waits (ManiSkill
+/// rollout, sta-small B = 1: 1260 µs per step on 2 threads vs 671 µs sequential).
+const PAR_MIN_WEIGHTS: usize = 1 << 18;
+/// Flops above which a product is split over threads (≈ 80 µs of single-core work).
+const PAR_MIN_FLOPS: usize = 1 << 23;
 
 /// Activation applied after the bias (before any residual add).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
