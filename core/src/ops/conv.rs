@@ -3,9 +3,9 @@
 //!
 //! All variants share one geometry: a 2-D convolution with per-axis stride, dilation and
 //! *leading* padding, and an explicitly given output size (trailing padding is implied).
-//! The im2col buffer is laid out `[B·P, C·kh·kw]` (P = Ho·Wo) so that forward, weight and input
-//! gradients are each a single GEMM over the whole batch:
-//!   forward  Y' [B·P, O]   = col · Wᵀ
+//! The forward pass uses a tap-major im2col per image, `[C·kh·kw, P]` (P = Ho·Wo), so that
+//! Y_b [O, P] = W · col_b is already NCHW. The backward passes use a `[B·P, C·kh·kw]` im2col so
+//! that the weight and input gradients are each a single GEMM over the whole batch:
 //!   weight   dW [O, CKK]   = dY'ᵀ · col
 //!   input    dcol [B·P, CKK] = dY' · W, then col2im (scatter-add)
 //! where Y' is the output permuted to `[B, P, O]`.
@@ -145,23 +145,74 @@ fn swap_last(data: &[f32], b: usize, r: usize, c: usize) -> Vec<f32> {
     out
 }
 
-/// Forward pass on raw slices: returns `[B, O, Ho, Wo]` data.
-fn forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &Geom) -> Vec<f32> {
-    let (p, ckk) = (g.p(), g.ckk());
-    let rows = g.b * p;
-    if rows == 0 || g.o == 0 {
-        return vec![0.0; rows * g.o];
-    }
-    let col = im2col(x, g);
-    let mut yt = vec![0.0f32; rows * g.o];
-    gemm_slices(&mut yt, &col, w, rows, ckk, g.o, false, true, false);
-    let mut y = swap_last(&yt, g.b, p, g.o);
-    if let Some(bias) = bias {
-        for (k, plane) in y.chunks_mut(p).enumerate() {
-            let bv = bias[k % g.o];
-            plane.iter_mut().for_each(|v| *v += bv);
+/// The output range `[lo, hi)` along one axis whose input coordinate `o·stride + k·dil − pad`
+/// for kernel tap `k` lies inside `[0, size)`.
+fn valid_range(
+    k: usize,
+    stride: usize,
+    dil: usize,
+    pad: usize,
+    size: usize,
+    out: usize,
+) -> (usize, usize) {
+    let off = (k * dil) as isize - pad as isize;
+    let s = stride as isize;
+    // o·s + off ≥ 0  ⇔  o ≥ ceil(−off / s);   o·s + off < size  ⇔  o < ceil((size − off) / s).
+    let lo = if off >= 0 { 0 } else { ((-off) + s - 1) / s };
+    let hi = ((size as isize - off) + s - 1).div_euclid(s).max(0);
+    let (lo, hi) = (lo as usize, (hi as usize).min(out));
+    (lo.min(hi), hi)
+}
+
+/// im2col of one image for the forward pass, transposed: `[C·kh·kw, P]` (one row per kernel
+/// tap, one column per output pixel), so each row segment is a strided copy of one input row
+/// and `W · col` is already the NCHW output (no transpose after the GEMM).
+fn im2col_taps(xb: &[f32], g: &Geom, col: &mut [f32]) {
+    let p = g.p();
+    for c in 0..g.c {
+        for i in 0..g.kh {
+            for j in 0..g.kw {
+                let r = (c * g.kh + i) * g.kw + j;
+                let row = &mut col[r * p..(r + 1) * p];
+                let (x0, x1) = valid_range(j, g.sw, g.dw, g.pw, g.w, g.wo);
+                let off = (j * g.dw) as isize - g.pw as isize;
+                for oy in 0..g.ho {
+                    let dst = &mut row[oy * g.wo..(oy + 1) * g.wo];
+                    let Some(iy) = src(oy, i, g.sh, g.dh, g.ph, g.h) else {
+                        dst.fill(0.0);
+                        continue;
+                    };
+                    let xrow = &xb[(c * g.h + iy) * g.w..(c * g.h + iy + 1) * g.w];
+                    dst[..x0].fill(0.0);
+                    dst[x1..].fill(0.0);
+                    for (ox, d) in (x0..x1).zip(&mut dst[x0..x1]) {
+                        *d = xrow[(ox as isize * g.sw as isize + off) as usize];
+                    }
+                }
+            }
         }
     }
+}
+
+/// Forward pass on raw slices: returns `[B, O, Ho, Wo]` data. Per image (in parallel over the
+/// batch): `Y_b [O, P] = W [O, CKK] · col_b [CKK, P]` with the tap-major im2col.
+fn forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &Geom) -> Vec<f32> {
+    let (p, ckk) = (g.p(), g.ckk());
+    let mut y = vec![0.0f32; g.b * g.o * p];
+    if y.is_empty() {
+        return y;
+    }
+    let img = g.c * g.h * g.w;
+    for_each_chunk(&mut y, g.o * p, |bi, yb| {
+        let mut col = vec![0.0f32; ckk * p];
+        im2col_taps(&x[bi * img..(bi + 1) * img], g, &mut col);
+        gemm_slices(yb, w, &col, g.o, ckk, p, false, false, false);
+        if let Some(bias) = bias {
+            for (plane, &bv) in yb.chunks_mut(p).zip(bias) {
+                plane.iter_mut().for_each(|v| *v += bv);
+            }
+        }
+    });
     y
 }
 
