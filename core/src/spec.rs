@@ -38,6 +38,22 @@ pub struct EnvSpec {
 }
 
 impl EnvSpec {
+    /// The paper's state-observation shape (`paper-state`: proprio 9, extero 30, 8 actions, as
+    /// ManiSkill's StackCube with a Panda), used by benchmarks and tests that need no real task.
+    pub fn paper_state(task: &str) -> EnvSpec {
+        EnvSpec {
+            task: task.into(),
+            backend: "embedded".into(),
+            control_mode: "pd_joint_delta_pos".into(),
+            proprio_dim: 9,
+            extero_dim: 30,
+            cameras: Vec::new(),
+            action_dim: 8,
+            control_hz: 20.0,
+            max_episode_steps: 200,
+        }
+    }
+
     /// Human-readable differences that make data or a model of `self` unusable with `other`
     /// (task, control mode, dimensions, cameras); empty when compatible.
     pub fn incompatibilities(&self, other: &EnvSpec) -> Vec<String> {

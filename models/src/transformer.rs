@@ -735,17 +735,7 @@ mod tests {
     /// bf16 weights change the actions by rounding only: close to f32, but not identical.
     #[test]
     fn bf16_weights_stay_close_to_f32() {
-        let spec = EnvSpec {
-            task: "t".into(),
-            backend: "embedded".into(),
-            control_mode: "pd_joint_delta_pos".into(),
-            proprio_dim: 9,
-            extero_dim: 30,
-            cameras: Vec::new(),
-            action_dim: 8,
-            control_hz: 20.0,
-            max_episode_steps: 200,
-        };
+        let spec = EnvSpec::paper_state("t");
         for arch in [Arch::Sta, Arch::Xattn] {
             let cfg = ModelConfig::preset("small", arch).unwrap();
             let p = build_policy(&cfg, &spec, 4).unwrap();

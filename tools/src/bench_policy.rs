@@ -82,17 +82,7 @@ pub struct Row {
 
 /// The paper's state-observation spec: P = 9, E = 30, A = 8.
 fn state_spec() -> EnvSpec {
-    EnvSpec {
-        task: "bench-policy".into(),
-        backend: "embedded".into(),
-        control_mode: "pd_joint_delta_pos".into(),
-        proprio_dim: 9,
-        extero_dim: 30,
-        cameras: Vec::new(),
-        action_dim: 8,
-        control_hz: 20.0,
-        max_episode_steps: 200,
-    }
+    EnvSpec::paper_state("bench-policy")
 }
 
 /// Two 128×128 cameras, no exteroceptive vector.

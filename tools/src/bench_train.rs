@@ -132,17 +132,7 @@ pub struct Row {
 /// The observation spec of `task`: a registry id, or `paper-state`.
 pub(crate) fn task_spec(task: &str) -> Result<EnvSpec> {
     if task == "paper-state" {
-        return Ok(EnvSpec {
-            task: "paper-state".into(),
-            backend: "embedded".into(),
-            control_mode: "pd_joint_delta_pos".into(),
-            proprio_dim: 9,
-            extero_dim: 30,
-            cameras: Vec::new(),
-            action_dim: 8,
-            control_hz: 20.0,
-            max_episode_steps: 200,
-        });
+        return Ok(EnvSpec::paper_state("paper-state"));
     }
     let env = crosta_sim::make_env(task, &crosta_sim::EnvOptions::default())
         .with_context(|| format!("--task {task}"))?;

@@ -66,7 +66,8 @@ fn window_cols(t: usize, history: usize, kl: usize, n: usize) -> (usize, usize) 
     ((t.saturating_sub(history) - kl) * n, (t + 1 - kl) * n)
 }
 
-/// Scratch of one (batch, head) pass: scores, their gradient, a transpose and K/Vᵀ.
+/// Scratch of the (batch, head) passes of one thread: scores, their gradient, a transpose and
+/// K/Vᵀ (sized for the largest query block; every use writes before it reads).
 struct Scratch {
     sc: Vec<f32>,
     dp: Vec<f32>,
@@ -127,11 +128,11 @@ pub fn window_attention_forward(
     // Per (batch, head), blocks of query steps: S = Q Kᵀ as one GEMM over the block's key range,
     // a softmax over each row's window columns (zeros outside), then O = P V as one GEMM.
     let tb = query_block(tl, history);
-    let f = |i: usize, o: &mut [f32], ls: &mut [f32]| {
+    let scratch = || Scratch::new(tl, history, m, n, dk, dv);
+    let f = |w: &mut Scratch, i: usize, o: &mut [f32], ls: &mut [f32]| {
         let qb = &q.data()[i * tl * m * dk..(i + 1) * tl * m * dk];
         let kb = &k.data()[i * tl * n * dk..(i + 1) * tl * n * dk];
         let vb = &v.data()[i * tl * n * dv..(i + 1) * tl * n * dv];
-        let mut w = Scratch::new(tl, history, m, n, dk, dv);
         for t0 in (0..tl).step_by(tb) {
             let t1 = (t0 + tb).min(tl);
             let kl = t0.saturating_sub(history);
@@ -182,12 +183,13 @@ pub fn window_attention_forward(
         out.par_chunks_mut(co)
             .zip(lse.par_chunks_mut(cl))
             .enumerate()
-            .for_each(|(i, (o, l))| simd(|| f(i, o, l)));
+            .for_each_init(scratch, |w, (i, (o, l))| simd(|| f(w, i, o, l)));
     } else {
+        let mut w = scratch();
         out.chunks_mut(co)
             .zip(lse.chunks_mut(cl))
             .enumerate()
-            .for_each(|(i, (o, l))| simd(|| f(i, o, l)));
+            .for_each(|(i, (o, l))| simd(|| f(&mut w, i, o, l)));
     }
     (
         Tensor::from_vec(out, &[b, h, tl, m, dv]),
@@ -234,14 +236,14 @@ pub fn window_attention_backward(
     // Per (batch, head) and query block, with P recomputed from the saved row log-sum-exp:
     // dP = dO Vᵀ, dS = P ∘ (dP − rowsum(dO ∘ O)) / √dk, dQ = dS K, dK += dSᵀ Q, dV += Pᵀ dO.
     let tb = query_block(tl, history);
-    let f = |i: usize, gq: &mut [f32], gk: &mut [f32], gv: &mut [f32]| {
+    let scratch = || Scratch::new(tl, history, m, n, dk, dv);
+    let f = |w: &mut Scratch, i: usize, gq: &mut [f32], gk: &mut [f32], gv: &mut [f32]| {
         let qb = &q.data()[i * tl * m * dk..(i + 1) * tl * m * dk];
         let kb = &k.data()[i * tl * n * dk..(i + 1) * tl * n * dk];
         let vb = &v.data()[i * tl * n * dv..(i + 1) * tl * n * dv];
         let ob = &out.data()[i * tl * m * dv..(i + 1) * tl * m * dv];
         let gob = &dout.data()[i * tl * m * dv..(i + 1) * tl * m * dv];
         let lb = &lse.data()[i * tl * m..(i + 1) * tl * m];
-        let mut w = Scratch::new(tl, history, m, n, dk, dv);
         for t0 in (0..tl).step_by(tb) {
             let t1 = (t0 + tb).min(tl);
             let kl = t0.saturating_sub(history);
@@ -306,13 +308,14 @@ pub fn window_attention_backward(
             .zip(dkk.par_chunks_mut(ck))
             .zip(dvv.par_chunks_mut(cv))
             .enumerate()
-            .for_each(|(i, ((a, bb), c))| simd(|| f(i, a, bb, c)));
+            .for_each_init(scratch, |w, (i, ((a, bb), c))| simd(|| f(w, i, a, bb, c)));
     } else {
+        let mut w = scratch();
         dq.chunks_mut(cq)
             .zip(dkk.chunks_mut(ck))
             .zip(dvv.chunks_mut(cv))
             .enumerate()
-            .for_each(|(i, ((a, bb), c))| simd(|| f(i, a, bb, c)));
+            .for_each(|(i, ((a, bb), c))| simd(|| f(&mut w, i, a, bb, c)));
     }
     (
         Tensor::from_vec(dq, q.shape()),
