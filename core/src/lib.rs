@@ -10,6 +10,7 @@ pub mod ops;
 pub mod rng;
 pub(crate) mod simd;
 pub mod spec;
+pub mod team;
 pub mod tensor;
 pub mod threads;
 

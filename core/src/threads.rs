@@ -8,9 +8,10 @@ pub fn num_threads() -> usize {
     rayon::current_num_threads()
 }
 
-/// True when called from inside a rayon worker (then kernels must not spawn more work).
+/// True when called from inside a rayon worker or a team section (`crate::team`); kernels
+/// must then not spawn more work.
 pub fn in_worker() -> bool {
-    rayon::current_thread_index().is_some()
+    rayon::current_thread_index().is_some() || crate::team::in_section()
 }
 
 /// The faer parallelism for a kernel doing about `flops` floating-point operations:

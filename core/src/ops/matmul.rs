@@ -1,7 +1,7 @@
 //! Matrix products: `matmul` (optionally transposed operands, batched, broadcast of a 2-D right
 //! operand) and `linear` (x · Wᵀ + b with PyTorch's `[out, in]` weight layout).
 
-use crate::ops::packed::{detected_isa, pack_and_gemm, skinny_gemm, Isa};
+use crate::ops::packed::{detected_isa, pack_and_gemm, skinny_gemm, Isa, PAR_MIN_FLOPS};
 use crate::threads::{in_worker, num_threads, par_for};
 use crate::Tensor;
 use faer::linalg::matmul::matmul as faer_matmul;
@@ -31,10 +31,21 @@ pub enum Backend {
 
 impl Backend {
     /// The concrete backend `Auto` resolves to for this problem.
-    pub fn resolve(self, m: usize, _k: usize, _n: usize, ta: bool, _tb: bool) -> Backend {
+    pub fn resolve(self, m: usize, k: usize, n: usize, ta: bool, _tb: bool) -> Backend {
         match self {
             Backend::Auto if !ta && m <= SKINNY_ROWS && detected_isa() != Isa::Scalar => {
                 Backend::Kernel
+            }
+            // Split over threads, per-thread packing of B scales better than faer's split
+            // (256×512×2048 at 2 threads: 227 vs 207 GFLOP/s best-of-40); alone, faer wins.
+            Backend::Auto
+                if !ta
+                    && 2 * m * k * n >= PAR_MIN_FLOPS
+                    && !in_worker()
+                    && num_threads() > 1
+                    && detected_isa() != Isa::Scalar =>
+            {
+                Backend::Packed
             }
             Backend::Auto => Backend::Faer,
             Backend::Kernel | Backend::Packed if ta => Backend::Faer,
@@ -104,7 +115,8 @@ pub fn gemm_slices_with(
             skinny_gemm(isa, dst, a, b, m, k, n, tb, accumulate, parallel);
         }
         Backend::Packed => {
-            pack_and_gemm(dst, a, b, m, k, n, tb, accumulate);
+            let parallel = !in_worker() && num_threads() > 1;
+            pack_and_gemm(dst, a, b, m, k, n, tb, accumulate, parallel);
         }
         Backend::Gemm => {
             // Element (i, p) of op(a) sits at i·rs + p·cs; likewise op(b)'s (p, j).
@@ -335,6 +347,9 @@ mod tests {
             (33, 20, 70),
             (70, 129, 31),
             (150, 300, 45),
+            // Above PAR_MIN_FLOPS: the threaded splits (per-thread packing) run.
+            (20, 300, 400),
+            (90, 200, 170),
         ];
         let backends = [
             Backend::Auto,
@@ -384,5 +399,58 @@ mod tests {
         let want = matmul_naive(&x.reshaped(&[18, 40]), &w, false, true);
         let want = Tensor::from_fn(&[18, 21], |i| want.data()[i] + bias.data()[i % 21]);
         assert!(y.reshaped(&[18, 21]).max_abs_diff(&want) < 1e-4);
+    }
+
+    /// Best-of-many GFLOP/s per backend, interleaved, on the bench shapes (no assertions; a
+    /// noisy shared machine makes medians of single runs unreliable for choosing backends):
+    /// `cargo test --release -p crosta-core backend_timings -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn backend_timings() {
+        use std::time::Instant;
+        let backends = [
+            ("faer", Backend::Faer),
+            ("gemm", Backend::Gemm),
+            ("kernel", Backend::Kernel),
+            ("pack", Backend::Packed),
+        ];
+        for &(m, k, n) in &[
+            (16, 512, 512),
+            (256, 512, 2048),
+            (512, 512, 512),
+            (16 * 24, 512, 1536),
+        ] {
+            let a = rand(&[m, k], 1);
+            let b = rand(&[k, n], 2);
+            let mut out = vec![0.0f32; m * n];
+            let mut best = [f64::MAX; 4];
+            let reps = (2e8 / (2 * m * k * n) as f64).ceil() as usize;
+            for _ in 0..40 {
+                for (i, &(_, be)) in backends.iter().enumerate() {
+                    let t0 = Instant::now();
+                    for _ in 0..reps {
+                        gemm_slices_with(
+                            be,
+                            &mut out,
+                            a.data(),
+                            b.data(),
+                            m,
+                            k,
+                            n,
+                            false,
+                            false,
+                            false,
+                        );
+                    }
+                    best[i] = best[i].min(t0.elapsed().as_secs_f64() / reps as f64);
+                }
+            }
+            let line: Vec<String> = backends
+                .iter()
+                .zip(best)
+                .map(|(&(name, _), t)| format!("{name} {:.1}", 2.0 * (m * k * n) as f64 / t / 1e9))
+                .collect();
+            eprintln!("{m}x{k}x{n} threads {}: {}", num_threads(), line.join("  "));
+        }
     }
 }

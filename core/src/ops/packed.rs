@@ -14,8 +14,10 @@ const KC: usize = 256;
 /// Rows of one cache block of a packed product (a multiple of the 12-row microkernel).
 const MC: usize = 144;
 
-/// Work (flops) below which the kernels here stay on the calling thread.
-pub const PAR_MIN_FLOPS: usize = 12 << 20;
+/// Work (flops) below which the kernels here stay on the calling thread. A (16×512)·(512×512)
+/// product (8 Mflop, ~30 µs on one core) already gains from two threads: 125 → 205 GFLOP/s
+/// best-of-40 (`backend_timings` in `ops::matmul`).
+pub const PAR_MIN_FLOPS: usize = 4 << 20;
 
 /// Instruction-set path of the microkernels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -71,14 +73,10 @@ fn split_count(flops: usize, units: usize, parallel: bool) -> usize {
     rayon::current_num_threads().min(units).max(1)
 }
 
-/// Runs `f(lo, hi)` over `units` column blocks, split into `chunks` contiguous ranges.
+/// Runs `f(lo, hi)` over `units` column blocks, split into `chunks` contiguous ranges (on the
+/// calling thread and the team, `crate::team`).
 fn for_chunks(units: usize, chunks: usize, f: impl Fn(usize, usize) + Sync) {
-    if chunks <= 1 {
-        f(0, units);
-        return;
-    }
-    use rayon::prelude::*;
-    (0..chunks).into_par_iter().for_each(|c| {
+    crate::team::par_parts(chunks, |c| {
         let lo = units * c / chunks;
         let hi = units * (c + 1) / chunks;
         if lo < hi {
@@ -445,15 +443,14 @@ impl PackedMatrix {
     }
 }
 
-/// Fills `dst` (`ceil(n/NR)·k·NR` floats) with the panels of B, given plain `[k, n]` or, when
-/// `tb`, `[n, k]`; padding columns of the last panel are zeroed.
-fn pack_into(dst: &mut [f32], b: &[f32], k: usize, n: usize, tb: bool) {
-    let panels = n.div_ceil(NR);
-    assert_eq!(dst.len(), panels * k * NR);
-    for pnl in 0..panels {
+/// Fills `dst` (`(hi − lo)·k·NR` floats) with panels `lo..hi` of B, given plain `[k, n]` or,
+/// when `tb`, `[n, k]`; padding columns of the last panel are zeroed.
+fn pack_panels(dst: &mut [f32], b: &[f32], k: usize, n: usize, tb: bool, lo: usize, hi: usize) {
+    assert_eq!(dst.len(), (hi - lo) * k * NR);
+    for pnl in lo..hi {
         let j0 = pnl * NR;
         let w = NR.min(n - j0);
-        let panel = &mut dst[pnl * k * NR..(pnl + 1) * k * NR];
+        let panel = &mut dst[(pnl - lo) * k * NR..(pnl - lo + 1) * k * NR];
         if tb {
             // Transpose in 64-deep slices so the written part of the panel (8 KiB) stays in L1
             // while the 32 source rows are read contiguously.
@@ -481,8 +478,15 @@ fn pack_into(dst: &mut [f32], b: &[f32], k: usize, n: usize, tb: bool) {
     }
 }
 
+/// Fills `dst` (`ceil(n/NR)·k·NR` floats) with all panels of B (see [`pack_panels`]).
+fn pack_into(dst: &mut [f32], b: &[f32], k: usize, n: usize, tb: bool) {
+    pack_panels(dst, b, k, n, tb, 0, n.div_ceil(NR));
+}
+
 /// `dst (+)= a · op(b)` by packing B into a reused thread-local buffer, then the blocked
-/// panel kernel (pays `k·n` copies per call; meant for many rows).
+/// panel kernel (pays `k·n` copies per call; meant for many rows). When the product is split
+/// over threads, each thread packs the panels of its own column range, so the copies run in
+/// parallel too and nothing is shared but the (read-only) operands.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn pack_and_gemm(
     dst: &mut [f32],
@@ -493,19 +497,45 @@ pub(crate) fn pack_and_gemm(
     n: usize,
     tb: bool,
     accumulate: bool,
+    parallel: bool,
 ) {
     thread_local! {
         static BUF: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
+    assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].fill(0.0);
+        }
+        return;
+    }
+    let isa = detected_isa();
     BUF.with(|buf| {
         let mut buf = buf.borrow_mut();
-        let len = n.div_ceil(NR) * k * NR;
+        let units = n.div_ceil(NR);
+        let len = units * k * NR;
         if buf.len() < len {
             buf.resize(len, 0.0);
         }
-        pack_into(&mut buf[..len], b, k, n, tb);
-        let isa = detected_isa();
-        packed_matmul(isa, &buf[..len], n, k, a, m, dst, accumulate, true);
+        let chunks = split_count(2 * m * k * n, units, parallel);
+        let (xp, bp, cp) = (
+            SendPtr(a.as_ptr()),
+            SendPtr(buf.as_mut_ptr()),
+            SendPtr(dst.as_mut_ptr()),
+        );
+        for_chunks(units, chunks, |lo, hi| {
+            let (xp, bp, cp) = (xp, bp, cp);
+            // SAFETY: chunks own disjoint panel ranges of the buffer and column ranges of dst.
+            unsafe {
+                let panels =
+                    std::slice::from_raw_parts_mut(bp.0.add(lo * k * NR), (hi - lo) * k * NR);
+                pack_panels(panels, b, k, n, tb, lo, hi);
+                blocked_chunk(isa, bp.0, n, k, xp.0, m, cp.0, accumulate, lo, hi);
+            }
+        });
     });
 }
 
@@ -556,36 +586,56 @@ fn packed_matmul(
     }
     for_chunks(units, chunks, |lo, hi| {
         let (xp, bp, cp) = (xp, bp, cp);
-        // Blocked loops: a KC-deep slice of a panel (32 KiB) stays in L1 and an MC×KC block
-        // of x in L2 while the panels of this chunk stream past.
-        for k0 in (0..k).step_by(KC) {
-            let kc = KC.min(k - k0);
-            let acc = accumulate || k0 > 0;
-            for i0 in (0..rows).step_by(MC) {
-                let mc = MC.min(rows - i0);
-                for pnl in lo..hi {
-                    let j0 = pnl * NR;
-                    let w = NR.min(n - j0);
-                    unsafe {
-                        panel_gemm(
-                            isa,
-                            xp.0.add(i0 * k + k0),
-                            k,
-                            mc,
-                            kc,
-                            bp.0.add(pnl * k * NR + k0 * NR),
-                            NR,
-                            w,
-                            true,
-                            cp.0.add(i0 * n + j0),
-                            n,
-                            acc,
-                        );
-                    }
-                }
+        // SAFETY: chunks write disjoint column ranges of out.
+        unsafe { blocked_chunk(isa, bp.0, n, k, xp.0, rows, cp.0, accumulate, lo, hi) };
+    });
+}
+
+/// Panels `lo..hi` of `out[rows×n] (+)= x[rows×k] · B` (B packed at `b`): blocked loops so a
+/// KC-deep slice of a panel (32 KiB) stays in L1 and an MC×KC block of x in L2 while the
+/// panels of this chunk stream past.
+///
+/// # Safety
+/// `b` holds all `ceil(n/NR)` panels (at least `lo..hi`), `x` `rows×k`, `out` `rows×n`; `isa`
+/// is available.
+#[allow(clippy::too_many_arguments)]
+unsafe fn blocked_chunk(
+    isa: Isa,
+    b: *const f32,
+    n: usize,
+    k: usize,
+    x: *const f32,
+    rows: usize,
+    out: *mut f32,
+    accumulate: bool,
+    lo: usize,
+    hi: usize,
+) {
+    for k0 in (0..k).step_by(KC) {
+        let kc = KC.min(k - k0);
+        let acc = accumulate || k0 > 0;
+        for i0 in (0..rows).step_by(MC) {
+            let mc = MC.min(rows - i0);
+            for pnl in lo..hi {
+                let j0 = pnl * NR;
+                let w = NR.min(n - j0);
+                panel_gemm(
+                    isa,
+                    x.add(i0 * k + k0),
+                    k,
+                    mc,
+                    kc,
+                    b.add(pnl * k * NR + k0 * NR),
+                    NR,
+                    w,
+                    true,
+                    out.add(i0 * n + j0),
+                    n,
+                    acc,
+                );
             }
         }
-    });
+    }
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -174,12 +174,7 @@ impl PackedLinear {
                 unsafe { self.columns(xp, rows, yp, ldy, lo, hi, act, accumulate) };
             }
         };
-        if chunks <= 1 {
-            run(0);
-        } else {
-            use rayon::prelude::*;
-            (0..chunks).into_par_iter().for_each(run);
-        }
+        crate::team::par_parts(chunks, run);
     }
 
     /// [`Self::forward_into`] into a fresh `[rows, out]` vector.
