@@ -1,6 +1,7 @@
 //! CPU kernels on [`crate::Tensor`], one family per file.
 
 pub mod activation;
+pub mod amx;
 pub mod conv;
 pub mod elementwise;
 pub mod embedding;

@@ -11,6 +11,7 @@
 //! dispatch), and both threads stream disjoint panel ranges.
 
 use crate::ops::activation::gelu_scalar;
+use crate::ops::amx::{self, bf16_round, AmxWeights};
 use crate::ops::packed::{detected_isa, panel_gemm, PackedMatrix, NR};
 use crate::threads::{in_worker, num_threads};
 use crate::Tensor;
@@ -49,11 +50,13 @@ pub struct PackedLinear {
     bias: Option<Vec<f32>>,
 }
 
-/// The weight panels, in f32 or bf16 (same layout: `ceil(out/NR)` panels of `in × NR`).
+/// The weight: f32 or bf16 panels (same layout: `ceil(out/NR)` panels of `in × NR`), or bf16
+/// AMX B tiles (`ops::amx`).
 #[derive(Clone, Debug)]
 enum Panels {
     F32(PackedMatrix),
     Bf16(Vec<u16>),
+    Amx(AmxWeights),
 }
 
 impl PackedLinear {
@@ -101,13 +104,23 @@ impl PackedLinear {
         }
     }
 
-    /// The same layer with its weight rounded to bf16 (round to nearest even; bias and
-    /// activations stay f32, products accumulate in f32): half the bytes streamed per step.
-    /// Each weight moves by at most 2⁻⁸ relative.
+    /// The same layer in reduced precision: its weight rounded to bf16 (round to nearest
+    /// even, each weight moves by at most 2⁻⁸ relative; bias stays f32, products accumulate
+    /// in f32): half the bytes streamed per step. On CPUs with AMX-BF16 the activations are
+    /// rounded to bf16 as well and the products run on the tile unit ([`Self::to_bf16_amx`]);
+    /// elsewhere activations stay f32 ([`Self::to_bf16_panels`]).
     pub fn to_bf16(&self) -> PackedLinear {
+        self.to_bf16_amx().unwrap_or_else(|| self.to_bf16_panels())
+    }
+
+    /// bf16 weight panels, f32 activations (AVX-512 or portable kernels).
+    pub fn to_bf16_panels(&self) -> PackedLinear {
         let w = match &self.w {
-            Panels::F32(p) => p.panels().iter().map(|&v| bf16_bits(v)).collect(),
             Panels::Bf16(w) => w.clone(),
+            _ => {
+                let p = self.f32_panels();
+                p.iter().map(|&v| bf16_round(v)).collect()
+            }
         };
         PackedLinear {
             w: Panels::Bf16(w),
@@ -116,9 +129,47 @@ impl PackedLinear {
         }
     }
 
+    /// bf16 weights and activations on AMX tiles; `None` where AMX is unavailable.
+    pub fn to_bf16_amx(&self) -> Option<PackedLinear> {
+        if !amx::available() {
+            return None;
+        }
+        let (n, k) = (self.out_f, self.in_f);
+        let p = self.f32_panels();
+        // Back to [out, in] from the panel layout (panel j/NR, row p, column j%NR).
+        let mut w = vec![0.0f32; n * k];
+        for j in 0..n {
+            for q in 0..k {
+                w[j * k + q] = p[(j / NR) * k * NR + q * NR + j % NR];
+            }
+        }
+        Some(PackedLinear {
+            w: Panels::Amx(AmxWeights::pack(&w, n, k)),
+            bias: self.bias.clone(),
+            ..*self
+        })
+    }
+
+    /// The weight panels as f32 (bf16 panels widened).
+    fn f32_panels(&self) -> Vec<f32> {
+        match &self.w {
+            Panels::F32(p) => p.panels().to_vec(),
+            Panels::Bf16(w) => w.iter().map(|&b| bf16_value(b)).collect(),
+            Panels::Amx(a) => {
+                let m = PackedMatrix::pack_nk(&a.unpack(), self.out_f, self.in_f);
+                m.panels().to_vec()
+            }
+        }
+    }
+
     /// Whether the weight is held in bf16.
     pub fn is_bf16(&self) -> bool {
-        matches!(self.w, Panels::Bf16(_))
+        !matches!(self.w, Panels::F32(_))
+    }
+
+    /// Whether the product runs on AMX tiles (activations rounded to bf16 too).
+    pub fn is_amx(&self) -> bool {
+        matches!(self.w, Panels::Amx(_))
     }
 
     /// Output features.
@@ -157,6 +208,10 @@ impl PackedLinear {
         if rows == 0 || n == 0 {
             return;
         }
+        if let Panels::Amx(aw) = &self.w {
+            self.forward_amx(aw, x, rows, y, ldy, act, accumulate);
+            return;
+        }
         let units = n.div_ceil(NR);
         let threads = num_threads();
         let parallel = threads > 1
@@ -175,6 +230,69 @@ impl PackedLinear {
             }
         };
         crate::team::par_parts(chunks, run);
+    }
+
+    /// [`Self::forward_into`] on AMX tiles: `x` rounded to bf16 once (shared by the threads),
+    /// then 32-column units split over the team; each 32×32 f32 block gets the epilogue while
+    /// it is in L1.
+    #[allow(clippy::too_many_arguments)]
+    fn forward_amx(
+        &self,
+        aw: &AmxWeights,
+        x: &[f32],
+        rows: usize,
+        y: &mut [f32],
+        ldy: usize,
+        act: Epilogue,
+        accumulate: bool,
+    ) {
+        thread_local! {
+            static XB: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        let (n, k) = (self.out_features(), self.in_features());
+        let threads = num_threads();
+        let parallel = threads > 1
+            && !in_worker()
+            && (k * n >= PAR_MIN_WEIGHTS || 2 * rows * k * n >= PAR_MIN_FLOPS);
+        let units = aw.units();
+        let chunks = if parallel { units.min(4 * threads) } else { 1 };
+        let yp = SendPtr(y.as_mut_ptr());
+        let bias = self.bias.as_deref();
+        XB.with(|xb| {
+            let mut xb = xb.borrow_mut();
+            aw.convert_rows(x, rows, &mut xb);
+            let xb: &[u16] = &xb;
+            crate::team::par_parts(chunks, |c| {
+                let (lo, hi) = (units * c / chunks, units * (c + 1) / chunks);
+                if lo >= hi {
+                    return;
+                }
+                let yp = yp;
+                let epilogue = |i0: usize, j0: usize, blk: &[f32]| {
+                    let j1 = (j0 + 32).min(n);
+                    for i in i0..(i0 + 32).min(rows) {
+                        // SAFETY: units own disjoint column ranges; row i < rows at stride
+                        // ldy ≥ n was checked by the caller.
+                        let row = unsafe {
+                            std::slice::from_raw_parts_mut(yp.0.add(i * ldy + j0), j1 - j0)
+                        };
+                        let src = &blk[(i - i0) * 32..(i - i0) * 32 + (j1 - j0)];
+                        let bias = bias.map(|b| &b[j0..j1]);
+                        match (act, accumulate) {
+                            (Epilogue::None, false) => finish::<0, false>(row, src, bias),
+                            (Epilogue::None, true) => finish::<0, true>(row, src, bias),
+                            (Epilogue::Gelu, false) => finish::<1, false>(row, src, bias),
+                            (Epilogue::Gelu, true) => finish::<1, true>(row, src, bias),
+                            (Epilogue::Relu, false) => finish::<2, false>(row, src, bias),
+                            (Epilogue::Relu, true) => finish::<2, true>(row, src, bias),
+                        }
+                    }
+                };
+                // SAFETY: AMX is available (this layer was built by `to_bf16_amx`) and `xb`
+                // came from `convert_rows` with `rows`.
+                unsafe { aw.blocks(xb, rows, lo, hi, epilogue) };
+            });
+        });
     }
 
     /// [`Self::forward_into`] into a fresh `[rows, out]` vector.
@@ -276,6 +394,7 @@ impl PackedLinear {
                         ldy,
                         acc,
                     ),
+                    Panels::Amx(_) => unreachable!("AMX layers take forward_amx"),
                     Panels::Bf16(w) => bf16_panel_gemm(
                         isa,
                         xa,
@@ -313,13 +432,26 @@ impl PackedLinear {
     }
 }
 
-/// The bf16 bit pattern nearest to `v` (round to nearest even; weights are finite).
-fn bf16_bits(v: f32) -> u16 {
-    let u = v.to_bits();
-    if v.is_nan() {
-        return ((u >> 16) | 0x40) as u16;
+/// `out (+)= act(v + bias)` over one row segment; `ACT` 0 none, 1 GELU, 2 ReLU (constants,
+/// so each of the six loops vectorizes without branches or copies).
+#[inline(always)]
+fn finish<const ACT: u8, const ACC: bool>(out: &mut [f32], v: &[f32], bias: Option<&[f32]>) {
+    let f = |o: &mut f32, x: f32| {
+        let x = match ACT {
+            1 => gelu_scalar(x),
+            2 => x.max(0.0),
+            _ => x,
+        };
+        *o = if ACC { *o + x } else { x };
+    };
+    match bias {
+        Some(b) => out
+            .iter_mut()
+            .zip(v)
+            .zip(b)
+            .for_each(|((o, &x), &bv)| f(o, x + bv)),
+        None => out.iter_mut().zip(v).for_each(|(o, &x)| f(o, x)),
     }
-    ((u + 0x7FFF + ((u >> 16) & 1)) >> 16) as u16
 }
 
 /// The f32 value of bf16 bits.
@@ -548,12 +680,12 @@ mod tests {
             let x = normal_tensor(&mut rng, &[rows, k], 0.0, 1.0);
             let w = normal_tensor(&mut rng, &[n, k], 0.0, 0.1);
             let b = normal_tensor(&mut rng, &[n], 0.0, 1.0);
-            let wr = w.map(|v| bf16_value(bf16_bits(v)));
+            let wr = w.map(|v| bf16_value(bf16_round(v)));
             for (&a, &r) in w.data().iter().zip(wr.data()) {
                 assert!((a - r).abs() <= a.abs() * 2f32.powi(-8), "{a} → {r}");
             }
-            let lin = PackedLinear::new(&w, Some(&b)).to_bf16();
-            assert!(lin.is_bf16());
+            let lin = PackedLinear::new(&w, Some(&b)).to_bf16_panels();
+            assert!(lin.is_bf16() && !lin.is_amx());
             let want = naive(&x, &wr, Some(&b), Epilogue::Gelu);
             let y = lin.forward(x.data(), rows, Epilogue::Gelu);
             let tol = 1e-4 * (k as f64).sqrt().max(1.0);
@@ -586,6 +718,59 @@ mod tests {
                 for (i, (&g, &e)) in out.iter().zip(&want).enumerate() {
                     assert!((g as f64 - e).abs() <= tol, "scalar [{i}] {g} vs {e}");
                 }
+            }
+        }
+    }
+
+    /// AMX: equals the f64 product of the bf16-rounded input and weight, with bias, GELU,
+    /// residual accumulate and a wider output stride, on shapes with remainders and one large
+    /// enough to split over threads (skipped where AMX is unavailable).
+    #[test]
+    fn amx_matches_naive_of_rounded_operands() {
+        let Some(_) = PackedLinear::new(&Tensor::zeros(&[1, 1]), None).to_bf16_amx() else {
+            eprintln!("AMX-BF16 not available here; skipped");
+            return;
+        };
+        let mut rng = Rng::new(22);
+        for &(rows, k, n) in &[
+            (1, 5, 3),
+            (8, 512, 96),
+            (13, 300, 65),
+            (40, 70, 40),
+            (24, 512, 1536),
+        ] {
+            let x = normal_tensor(&mut rng, &[rows, k], 0.0, 1.0);
+            let w = normal_tensor(&mut rng, &[n, k], 0.0, 0.1);
+            let b = normal_tensor(&mut rng, &[n], 0.0, 1.0);
+            let round = |t: &Tensor| t.map(|v| bf16_value(bf16_round(v)));
+            let (xr, wr) = (round(&x), round(&w));
+            let lin = PackedLinear::new(&w, Some(&b)).to_bf16_amx().unwrap();
+            assert!(lin.is_amx() && lin.is_bf16());
+            let want = naive(&xr, &wr, Some(&b), Epilogue::Gelu);
+            let tol = 1e-4 * (k as f64).sqrt().max(1.0);
+            // Strided output holding old values: y += GELU(x Wᵀ + b), pad columns untouched.
+            let ldy = n + 3;
+            let old: Vec<f32> = (0..rows * ldy).map(|i| (i % 7) as f32 * 0.25).collect();
+            let mut y = old.clone();
+            lin.forward_into(x.data(), rows, &mut y, ldy, Epilogue::Gelu, true);
+            for i in 0..rows {
+                for j in 0..ldy {
+                    let (g, o) = (y[i * ldy + j] as f64, old[i * ldy + j] as f64);
+                    if j < n {
+                        let e = want[i * n + j] + o;
+                        assert!((g - e).abs() <= tol, "{rows}x{k}x{n} ({i},{j}) {g} vs {e}");
+                    } else {
+                        assert_eq!(g, o, "pad column ({i},{j}) written");
+                    }
+                }
+            }
+            let y = lin.forward(x.data(), rows, Epilogue::None);
+            let want = naive(&xr, &wr, Some(&b), Epilogue::None);
+            for (i, (&g, &e)) in y.iter().zip(&want).enumerate() {
+                assert!(
+                    (g as f64 - e).abs() <= tol,
+                    "{rows}x{k}x{n} plain [{i}] {g} vs {e}"
+                );
             }
         }
     }
