@@ -94,10 +94,13 @@ impl EpisodeState {
     }
 
     /// Opt-in (call before the first step): Cached steps of the decoder policies (sta, nohist,
-    /// xattn) read bf16-rounded copies of the linear weights (activations, biases, norms,
-    /// embeddings and accumulation stay f32): half the weight bytes per step. Actions then
-    /// differ from f32 by rounding only (each weight moves ≤ 2⁻⁸ relative; the tests bound the
-    /// action difference, see `transformer::tests`). Other archs and Exact mode ignore it.
+    /// xattn) read bf16-rounded copies of the linear weights: half the weight bytes per step.
+    /// On CPUs with AMX-BF16 (and an OS that grants it; `CROSTA_NO_AMX=1` opts out) the
+    /// linears' inputs are rounded to bf16 too and the products run on the tile unit
+    /// (`crosta_core::ops::amx`); elsewhere activations stay f32. Biases, norms, embeddings,
+    /// attention and all sums stay f32. Actions then differ from f32 by rounding only (each
+    /// weight moves ≤ 2⁻⁸ relative; `transformer::tests` bounds the action difference at
+    /// 5e-3·(1 + max |action|), measured 1.9e-3). Other archs and Exact mode ignore it.
     pub fn with_bf16_weights(mut self, on: bool) -> EpisodeState {
         self.bf16_weights = on;
         self

@@ -44,6 +44,8 @@ pub struct EvalOptions {
     pub history: Option<usize>,
     /// Step mode of Transformer policies.
     pub step_mode: StepMode,
+    /// Cached steps of the decoder policies in bf16 (`EpisodeState::with_bf16_weights`).
+    pub bf16_weights: bool,
 }
 
 impl Default for EvalOptions {
@@ -56,6 +58,7 @@ impl Default for EvalOptions {
             mask_exteroceptive: false,
             history: None,
             step_mode: StepMode::Exact,
+            bf16_weights: false,
         }
     }
 }
@@ -193,6 +196,7 @@ pub fn evaluate(policy: &dyn Policy, env_id: &str, opts: &EvalOptions) -> Bridge
         if let Some(k) = opts.history {
             runner = runner.with_history(k)?;
         }
+        runner = runner.with_bf16_weights(opts.bf16_weights);
         let t0 = Instant::now();
         let stats = venv.evaluate(&mut runner, opts.episodes)?;
         total_secs += t0.elapsed().as_secs_f64();
@@ -280,6 +284,7 @@ mod tests {
             mask_exteroceptive: true,
             history: Some(1),
             step_mode: StepMode::Cached,
+            bf16_weights: true,
         };
         let r = evaluate(p.as_ref(), "planar-peg", &opts).unwrap();
         assert_eq!(r.episodes, 6);

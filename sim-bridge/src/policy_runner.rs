@@ -227,13 +227,22 @@ impl<'p> PolicyRunner<'p> {
             self.state = self
                 .policy
                 .new_state(self.num_envs)
-                .with_mode(StepMode::Cached);
+                .with_mode(StepMode::Cached)
+                .with_bf16_weights(self.state.bf16_weights());
             self.history = Some(HistoryReplay {
                 k,
                 rings: vec![VecDeque::new(); self.num_envs],
             });
         }
         Ok(self)
+    }
+
+    /// Opt-in bf16 Cached steps (`EpisodeState::with_bf16_weights`; on AMX CPUs activations
+    /// are rounded to bf16 too). Call before the first action.
+    pub fn with_bf16_weights(mut self, on: bool) -> Self {
+        let st = std::mem::replace(&mut self.state, self.policy.new_state(self.num_envs));
+        self.state = st.with_bf16_weights(on);
+        self
     }
 
     /// Actions `[B, A]` in [−1, 1] for the batch observation `obs`.

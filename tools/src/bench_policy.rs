@@ -7,7 +7,8 @@
 //! (E = 0, N = 33), config label `<config>-img`.
 //!
 //! Impls: `crosta` (StepMode::Cached: KV / STA caches), `crosta-bf16` (the same with the opt-in
-//! bf16 weights, `EpisodeState::with_bf16_weights`; only with `--impls`), `crosta-exact` (StepMode::Exact:
+//! bf16 step, `EpisodeState::with_bf16_weights`: bf16 weights, and on AMX CPUs bf16 activations
+//! on the tile unit; decoder archs), `crosta-exact` (StepMode::Exact:
 //! recompute over W(t); transformers only — tcn/lstm always recompute their core), `torch-window`
 //! (the twin's forward_sequence over W(t) each step), `torch-cached` (the twin's incremental
 //! stepper). Every row is one step on a warm state (k+1 steps taken first); crosta and torch both
@@ -49,7 +50,7 @@ pub struct Args {
     #[arg(long)]
     pub no_torch: bool,
     /// Impls to time (comma-separated: crosta, crosta-bf16, crosta-exact, torch-window,
-    /// torch-cached; default all that apply except crosta-bf16, the opt-in bf16 weights).
+    /// torch-cached; default all that apply).
     #[arg(long, value_delimiter = ',')]
     pub impls: Vec<String>,
     /// Time budget per row in seconds (default 0.6, quick 0.15; at most 500 reps per row).
@@ -340,10 +341,7 @@ pub fn run(args: Args) -> Result<()> {
             IMPLS.join(", ")
         );
     }
-    // crosta-bf16 (opt-in bf16 weights) only when asked for.
-    let want = |imp: &str| {
-        (args.impls.is_empty() && imp != "crosta-bf16") || args.impls.iter().any(|i| i == imp)
-    };
+    let want = |imp: &str| args.impls.is_empty() || args.impls.iter().any(|i| i == imp);
     let py = if args.no_torch {
         None
     } else {

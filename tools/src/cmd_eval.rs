@@ -42,6 +42,10 @@ pub struct Args {
     /// Transformer step mode: exact (window recompute) or cached (incremental).
     #[arg(long, default_value = "exact", value_name = "MODE")]
     step_mode: String,
+    /// Cached steps in bf16 (sta, nohist, xattn; weights, and on AMX CPUs activations, rounded
+    /// to bf16; actions within ~2e-3 of f32); needs `--step-mode cached`.
+    #[arg(long)]
+    bf16: bool,
     /// Write the report as JSON to FILE.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
@@ -53,6 +57,9 @@ pub fn run(a: Args) -> Result<()> {
         bail!("--seeds: expected at least one seed");
     }
     let step_mode = parse_step_mode(&a.step_mode).context("--step-mode")?;
+    if a.bf16 && step_mode != crosta_models::StepMode::Cached {
+        anyhow::bail!("--bf16 applies to cached steps only; add --step-mode cached");
+    }
     let policy = crosta_models::load_policy(&a.ckpt)
         .with_context(|| format!("loading checkpoint {}", a.ckpt.display()))?;
     let trained_limit = policy.spec().max_episode_steps;
@@ -67,6 +74,7 @@ pub fn run(a: Args) -> Result<()> {
         mask_exteroceptive: a.mask_exteroceptive,
         history: a.history,
         step_mode,
+        bf16_weights: a.bf16,
     };
     let r = evaluate(policy.as_ref(), &a.env, &opts)
         .with_context(|| format!("evaluating {} on {}", a.ckpt.display(), a.env))?;
@@ -76,7 +84,11 @@ pub fn run(a: Args) -> Result<()> {
         r.env_id,
         r.arch,
         r.history,
-        r.step_mode,
+        if a.bf16 {
+            format!("{} (bf16)", r.step_mode)
+        } else {
+            r.step_mode.to_string()
+        },
         if r.mask_exteroceptive { "on" } else { "off" }
     );
     println!("{:<10}{:>10}{:>10}", "seed", "episodes", "success");
