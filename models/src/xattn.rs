@@ -7,7 +7,14 @@
 //! τ order), masks τ ∉ W(t); step mode keeps a ring of projected K/V per env (exact same math).
 
 use crosta_autograd::{Graph, Var};
+use crosta_core::ops::matmul::gemm_slices;
 use crosta_core::Tensor;
+
+thread_local! {
+    /// Per-thread scratch of a cached step: content and lag scores, ring- and lag-order
+    /// probabilities (`4 · M · (k+1)·N` floats).
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
 
 /// Additive mask for keys outside the window (exp underflows to exactly 0).
 const MASKED: f32 = -1e9;
@@ -135,39 +142,50 @@ impl XattnCache {
             kr[slot..slot + blk].copy_from_slice(&kz.data()[i * blk..(i + 1) * blk]);
             vr[slot..slot + blk].copy_from_slice(&vz.data()[i * blk..(i + 1) * blk]);
             let eoff = hh * cap * blk;
-            let mut sc = vec![0.0f32; nwin * n];
-            for mm in 0..m {
-                let qr = &q.data()[(i * m + mm) * dh..(i * m + mm + 1) * dh];
-                for w in 0..nwin {
-                    let tau = t + 1 - nwin + w;
-                    let j = t - tau;
-                    let ks = (tau % cap) * blk;
-                    for nn in 0..n {
-                        let kk = &kr[ks + nn * dh..ks + (nn + 1) * dh];
-                        let er = &ke[eoff + (j * n + nn) * dh..eoff + (j * n + nn + 1) * dh];
-                        let s: f32 = (0..dh).map(|x| qr[x] * (kk[x] + er[x])).sum();
-                        sc[w * n + nn] = s * scale;
+            let capn = cap * n;
+            let qd = &q.data()[i * m * dh..(i + 1) * m * dh];
+            let (ek, ev) = (&ke[eoff..eoff + capn * dh], &ve[eoff..eoff + capn * dh]);
+            SCRATCH.with(|sc| {
+                let mut sc = sc.borrow_mut();
+                sc.resize(4 * m * capn, 0.0);
+                let (qk, rest) = sc.split_at_mut(m * capn);
+                let (qe, rest) = rest.split_at_mut(m * capn);
+                let (pr, pl) = rest.split_at_mut(m * capn);
+                // Scores split as in sequence mode: q·k_τ over the ring slots (content) plus
+                // q·E^k_j over the lags, each one small GEMM; gathered per window position.
+                gemm_slices(qk, qd, kr, m, dh, capn, false, true, false);
+                gemm_slices(qe, qd, ek, m, dh, capn, false, true, false);
+                pr.fill(0.0);
+                pl.fill(0.0);
+                let mut row = vec![0.0f32; nwin * n];
+                for mm in 0..m {
+                    for w in 0..nwin {
+                        let tau = t + 1 - nwin + w;
+                        let (s0, j0) = ((tau % cap) * n, (t - tau) * n);
+                        for nn in 0..n {
+                            row[w * n + nn] =
+                                (qk[mm * capn + s0 + nn] + qe[mm * capn + j0 + nn]) * scale;
+                        }
                     }
-                }
-                let mx = sc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                sc.iter_mut()
-                    .for_each(|s| *s = crosta_core::ops::fastmath::exp_f32(*s - mx));
-                let z: f32 = sc.iter().sum();
-                let o = &mut o[mm * dh..(mm + 1) * dh];
-                for w in 0..nwin {
-                    let tau = t + 1 - nwin + w;
-                    let j = t - tau;
-                    let vs = (tau % cap) * blk;
-                    for nn in 0..n {
-                        let p = sc[w * n + nn] / z;
-                        let vv = &vr[vs + nn * dh..vs + (nn + 1) * dh];
-                        let er = &ve[eoff + (j * n + nn) * dh..eoff + (j * n + nn + 1) * dh];
-                        for x in 0..dh {
-                            o[x] += p * (vv[x] + er[x]);
+                    let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    row.iter_mut()
+                        .for_each(|s| *s = crosta_core::ops::fastmath::exp_f32(*s - mx));
+                    let z: f32 = row.iter().sum();
+                    // Probabilities scattered to ring-slot order (for v_τ) and lag order (E^v_j).
+                    for w in 0..nwin {
+                        let tau = t + 1 - nwin + w;
+                        let (s0, j0) = ((tau % cap) * n, (t - tau) * n);
+                        for nn in 0..n {
+                            let p = row[w * n + nn] / z;
+                            pr[mm * capn + s0 + nn] = p;
+                            pl[mm * capn + j0 + nn] = p;
                         }
                     }
                 }
-            }
+                // out = P_ring · V_ring + P_lag · E^v.
+                gemm_slices(o, pr, vr, m, capn, dh, false, false, false);
+                gemm_slices(o, pl, ev, m, capn, dh, false, false, true);
+            });
         };
         let chunk = (m * dh).max(1);
         let ring = (cap * blk).max(1);

@@ -7,7 +7,11 @@
 pub fn exp_f32(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
     // n = round(x / ln 2); r = x − n·ln 2 in two parts for accuracy.
-    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    // floor() by truncation and a correction (exact for |t| < 2³¹): `f32::floor` is a libm
+    // call on baseline x86-64 (no SSE4.1 `roundss`) and blocks vectorization.
+    let t = x * std::f32::consts::LOG2_E + 0.5;
+    let tr = (t as i32) as f32;
+    let n = if tr > t { tr - 1.0 } else { tr };
     let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
     let z = r * r;
     let mut y = 1.987_569_1e-4f32;

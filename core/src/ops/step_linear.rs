@@ -277,15 +277,8 @@ impl PackedLinear {
                             std::slice::from_raw_parts_mut(yp.0.add(i * ldy + j0), j1 - j0)
                         };
                         let src = &blk[(i - i0) * 32..(i - i0) * 32 + (j1 - j0)];
-                        let bias = bias.map(|b| &b[j0..j1]);
-                        match (act, accumulate) {
-                            (Epilogue::None, false) => finish::<0, false>(row, src, bias),
-                            (Epilogue::None, true) => finish::<0, true>(row, src, bias),
-                            (Epilogue::Gelu, false) => finish::<1, false>(row, src, bias),
-                            (Epilogue::Gelu, true) => finish::<1, true>(row, src, bias),
-                            (Epilogue::Relu, false) => finish::<2, false>(row, src, bias),
-                            (Epilogue::Relu, true) => finish::<2, true>(row, src, bias),
-                        }
+                        let bias = bias.map_or(&[][..], |b| &b[j0..j1]);
+                        finish_row(row, src, bias, act, accumulate);
                     }
                 };
                 // SAFETY: AMX is available (this layer was built by `to_bf16_amx`) and `xb`
@@ -452,6 +445,21 @@ fn finish<const ACT: u8, const ACC: bool>(out: &mut [f32], v: &[f32], bias: Opti
             .for_each(|((o, &x), &bv)| f(o, x + bv)),
         None => out.iter_mut().zip(v).for_each(|(o, &x)| f(o, x)),
     }
+}
+
+crate::attention::kernels::multiversion! {
+/// `out (+)= act(v + bias)` (`bias` empty: none), AVX-512 where available.
+fn finish_row(out: &mut [f32], v: &[f32], bias: &[f32], act: Epilogue, accumulate: bool) {
+    let bias = (!bias.is_empty()).then_some(bias);
+    match (act, accumulate) {
+        (Epilogue::None, false) => finish::<0, false>(out, v, bias),
+        (Epilogue::None, true) => finish::<0, true>(out, v, bias),
+        (Epilogue::Gelu, false) => finish::<1, false>(out, v, bias),
+        (Epilogue::Gelu, true) => finish::<1, true>(out, v, bias),
+        (Epilogue::Relu, false) => finish::<2, false>(out, v, bias),
+        (Epilogue::Relu, true) => finish::<2, true>(out, v, bias),
+    }
+}
 }
 
 /// The f32 value of bf16 bits.
