@@ -416,41 +416,51 @@ mod tests {
         ];
         for &(m, k, n) in &[
             (16, 512, 512),
+            (64, 512, 2048),
+            (128, 512, 2048),
             (256, 512, 2048),
             (512, 512, 512),
             (16 * 24, 512, 1536),
         ] {
-            let a = rand(&[m, k], 1);
-            let b = rand(&[k, n], 2);
-            let mut out = vec![0.0f32; m * n];
-            let mut best = [f64::MAX; 4];
-            let reps = (2e8 / (2 * m * k * n) as f64).ceil() as usize;
-            for _ in 0..40 {
-                for (i, &(_, be)) in backends.iter().enumerate() {
-                    let t0 = Instant::now();
-                    for _ in 0..reps {
-                        gemm_slices_with(
-                            be,
-                            &mut out,
-                            a.data(),
-                            b.data(),
-                            m,
-                            k,
-                            n,
-                            false,
-                            false,
-                            false,
-                        );
+            for tb in [false, true] {
+                let a = rand(&[m, k], 1);
+                let b = rand(&(if tb { [n, k] } else { [k, n] }), 2);
+                let mut out = vec![0.0f32; m * n];
+                let mut best = [f64::MAX; 4];
+                let reps = (2e8 / (2 * m * k * n) as f64).ceil() as usize;
+                for _ in 0..40 {
+                    for (i, &(_, be)) in backends.iter().enumerate() {
+                        let t0 = Instant::now();
+                        for _ in 0..reps {
+                            gemm_slices_with(
+                                be,
+                                &mut out,
+                                a.data(),
+                                b.data(),
+                                m,
+                                k,
+                                n,
+                                false,
+                                false,
+                                false,
+                            );
+                        }
+                        best[i] = best[i].min(t0.elapsed().as_secs_f64() / reps as f64);
                     }
-                    best[i] = best[i].min(t0.elapsed().as_secs_f64() / reps as f64);
                 }
+                let line: Vec<String> = backends
+                    .iter()
+                    .zip(best)
+                    .map(|(&(name, _), t)| {
+                        format!("{name} {:.1}", 2.0 * (m * k * n) as f64 / t / 1e9)
+                    })
+                    .collect();
+                eprintln!(
+                    "{m}x{k}x{n} tb={tb} threads {}: {}",
+                    num_threads(),
+                    line.join("  ")
+                );
             }
-            let line: Vec<String> = backends
-                .iter()
-                .zip(best)
-                .map(|(&(name, _), t)| format!("{name} {:.1}", 2.0 * (m * k * n) as f64 / t / 1e9))
-                .collect();
-            eprintln!("{m}x{k}x{n} threads {}: {}", num_threads(), line.join("  "));
         }
     }
 }
