@@ -12,7 +12,7 @@ use crosta_core::Tensor;
 
 thread_local! {
     /// Per-thread scratch of a cached step: content and lag scores, ring- and lag-order
-    /// probabilities (`4 · M · (k+1)·N` floats).
+    /// probabilities (`4 · M · (k+1)·N` floats), and one row of window scores.
     static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
@@ -147,17 +147,17 @@ impl XattnCache {
             let (ek, ev) = (&ke[eoff..eoff + capn * dh], &ve[eoff..eoff + capn * dh]);
             SCRATCH.with(|sc| {
                 let mut sc = sc.borrow_mut();
-                sc.resize(4 * m * capn, 0.0);
+                sc.resize(4 * m * capn + nwin * n, 0.0);
                 let (qk, rest) = sc.split_at_mut(m * capn);
                 let (qe, rest) = rest.split_at_mut(m * capn);
-                let (pr, pl) = rest.split_at_mut(m * capn);
+                let (pr, rest) = rest.split_at_mut(m * capn);
+                let (pl, row) = rest.split_at_mut(m * capn);
                 // Scores split as in sequence mode: q·k_τ over the ring slots (content) plus
                 // q·E^k_j over the lags, each one small GEMM; gathered per window position.
                 gemm_slices(qk, qd, kr, m, dh, capn, false, true, false);
                 gemm_slices(qe, qd, ek, m, dh, capn, false, true, false);
                 pr.fill(0.0);
                 pl.fill(0.0);
-                let mut row = vec![0.0f32; nwin * n];
                 for mm in 0..m {
                     for w in 0..nwin {
                         let tau = t + 1 - nwin + w;

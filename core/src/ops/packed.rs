@@ -85,6 +85,21 @@ fn for_chunks(units: usize, chunks: usize, f: impl Fn(usize, usize) + Sync) {
     });
 }
 
+/// Handles the degenerate products (no rows, columns or depth: `dst` is left, or zeroed
+/// unless accumulating); returns whether there is nothing left to compute.
+fn empty_product(dst: &mut [f32], m: usize, n: usize, k: usize, accumulate: bool) -> bool {
+    if m == 0 || n == 0 {
+        return true;
+    }
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].fill(0.0);
+        }
+        return true;
+    }
+    false
+}
+
 /// Row-block height for `m` rows with at most `mr` per block, balanced (16 rows → 8 + 8).
 fn row_block(m: usize, mr: usize) -> usize {
     let blocks = m.div_ceil(mr);
@@ -252,13 +267,7 @@ pub(crate) fn skinny_gemm(
         "matmul: {isa:?} kernels not supported here"
     );
     assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            dst[..m * n].fill(0.0);
-        }
+    if empty_product(dst, m, n, k, accumulate) {
         return;
     }
     let (ap, bp, cp) = (
@@ -503,13 +512,7 @@ pub(crate) fn pack_and_gemm(
         static BUF: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
     assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            dst[..m * n].fill(0.0);
-        }
+    if empty_product(dst, m, n, k, accumulate) {
         return;
     }
     let isa = detected_isa();
@@ -568,7 +571,7 @@ fn packed_matmul(
         isa.available(),
         "packed matmul: {isa:?} kernels not supported here"
     );
-    if rows == 0 || n == 0 {
+    if empty_product(out, rows, n, k, accumulate) {
         return;
     }
     let units = n.div_ceil(NR);
@@ -578,12 +581,6 @@ fn packed_matmul(
         SendPtr(data.as_ptr()),
         SendPtr(out.as_mut_ptr()),
     );
-    if k == 0 {
-        if !accumulate {
-            out.fill(0.0);
-        }
-        return;
-    }
     for_chunks(units, chunks, |lo, hi| {
         let (xp, bp, cp) = (xp, bp, cp);
         // SAFETY: chunks write disjoint column ranges of out.

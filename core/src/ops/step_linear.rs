@@ -117,10 +117,11 @@ impl PackedLinear {
     pub fn to_bf16_panels(&self) -> PackedLinear {
         let w = match &self.w {
             Panels::Bf16(w) => w.clone(),
-            _ => {
-                let p = self.f32_panels();
-                p.iter().map(|&v| bf16_round(v)).collect()
-            }
+            _ => PackedMatrix::pack_nk(&self.weight_rows(), self.out_f, self.in_f)
+                .panels()
+                .iter()
+                .map(|&v| bf16_round(v))
+                .collect(),
         };
         PackedLinear {
             w: Panels::Bf16(w),
@@ -131,34 +132,30 @@ impl PackedLinear {
 
     /// bf16 weights and activations on AMX tiles; `None` where AMX is unavailable.
     pub fn to_bf16_amx(&self) -> Option<PackedLinear> {
-        if !amx::available() {
-            return None;
-        }
-        let (n, k) = (self.out_f, self.in_f);
-        let p = self.f32_panels();
-        // Back to [out, in] from the panel layout (panel j/NR, row p, column j%NR).
-        let mut w = vec![0.0f32; n * k];
-        for j in 0..n {
-            for q in 0..k {
-                w[j * k + q] = p[(j / NR) * k * NR + q * NR + j % NR];
-            }
-        }
-        Some(PackedLinear {
-            w: Panels::Amx(AmxWeights::pack(&w, n, k)),
+        amx::available().then(|| PackedLinear {
+            w: Panels::Amx(AmxWeights::pack(&self.weight_rows(), self.out_f, self.in_f)),
             bias: self.bias.clone(),
             ..*self
         })
     }
 
-    /// The weight panels as f32 (bf16 panels widened).
-    fn f32_panels(&self) -> Vec<f32> {
-        match &self.w {
-            Panels::F32(p) => p.panels().to_vec(),
-            Panels::Bf16(w) => w.iter().map(|&b| bf16_value(b)).collect(),
-            Panels::Amx(a) => {
-                let m = PackedMatrix::pack_nk(&a.unpack(), self.out_f, self.in_f);
-                m.panels().to_vec()
+    /// The weight as f32 `[out, in]` rows (bf16 values widened).
+    fn weight_rows(&self) -> Vec<f32> {
+        let (n, k) = (self.out_f, self.in_f);
+        // Element (j, q) of a panel layout: panel j/NR, row q, column j%NR.
+        let unpanel = |at: &dyn Fn(usize) -> f32| {
+            let mut w = vec![0.0f32; n * k];
+            for j in 0..n {
+                for q in 0..k {
+                    w[j * k + q] = at((j / NR) * k * NR + q * NR + j % NR);
+                }
             }
+            w
+        };
+        match &self.w {
+            Panels::F32(p) => unpanel(&|i| p.panels()[i]),
+            Panels::Bf16(w) => unpanel(&|i| bf16_value(w[i])),
+            Panels::Amx(a) => a.unpack(),
         }
     }
 
@@ -213,12 +210,7 @@ impl PackedLinear {
             return;
         }
         let units = n.div_ceil(NR);
-        let threads = num_threads();
-        let parallel = threads > 1
-            && !in_worker()
-            && (k * n >= PAR_MIN_WEIGHTS || 2 * rows * k * n >= PAR_MIN_FLOPS);
-        // A few chunks per thread, so a descheduled thread's share can be taken over.
-        let chunks = if parallel { units.min(4 * threads) } else { 1 };
+        let chunks = self.chunks(rows, units);
         let xp = SendPtr(x.as_ptr());
         let yp = SendPtr(y.as_mut_ptr());
         let run = |c: usize| {
@@ -230,6 +222,22 @@ impl PackedLinear {
             }
         };
         crate::team::par_parts(chunks, run);
+    }
+
+    /// How many parts a product of `rows` rows over `units` column units splits into: one
+    /// unless it is big enough (weights or flops) and not already inside a parallel section;
+    /// else a few per thread, so a descheduled thread's share can be taken over.
+    fn chunks(&self, rows: usize, units: usize) -> usize {
+        let (n, k) = (self.out_f, self.in_f);
+        let threads = num_threads();
+        let parallel = threads > 1
+            && !in_worker()
+            && (k * n >= PAR_MIN_WEIGHTS || 2 * rows * k * n >= PAR_MIN_FLOPS);
+        if parallel {
+            units.min(4 * threads)
+        } else {
+            1
+        }
     }
 
     /// [`Self::forward_into`] on AMX tiles: `x` rounded to bf16 once (shared by the threads),
@@ -249,13 +257,9 @@ impl PackedLinear {
         thread_local! {
             static XB: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
         }
-        let (n, k) = (self.out_features(), self.in_features());
-        let threads = num_threads();
-        let parallel = threads > 1
-            && !in_worker()
-            && (k * n >= PAR_MIN_WEIGHTS || 2 * rows * k * n >= PAR_MIN_FLOPS);
+        let n = self.out_features();
         let units = aw.units();
-        let chunks = if parallel { units.min(4 * threads) } else { 1 };
+        let chunks = self.chunks(rows, units);
         let yp = SendPtr(y.as_mut_ptr());
         let bias = self.bias.as_deref();
         XB.with(|xb| {
