@@ -678,6 +678,37 @@ mod x86 {
         }
     }
 
+    /// Rows of B fetched ahead by the `R × 32` panel kernel.
+    const PREFETCH_ROWS: usize = 8;
+
+    /// The depth loop of [`mk512`] over a fully readable 32-column panel.
+    #[inline(always)]
+    unsafe fn full_depth<const R: usize, const PREFETCH: bool>(
+        a: *const f32,
+        lda: usize,
+        k: usize,
+        b: *const f32,
+        ldb: usize,
+        c0: &mut [__m512; R],
+        c1: &mut [__m512; R],
+    ) {
+        for p in 0..k {
+            let bp = b.add(p * ldb);
+            if PREFETCH {
+                let ahead = bp.wrapping_add(PREFETCH_ROWS * ldb) as *const i8;
+                _mm_prefetch::<_MM_HINT_T0>(ahead);
+                _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
+            }
+            let b0 = _mm512_loadu_ps(bp);
+            let b1 = _mm512_loadu_ps(bp.add(16));
+            for i in 0..R {
+                let av = _mm512_set1_ps(*a.add(i * lda + p));
+                c0[i] = _mm512_fmadd_ps(av, b0, c0[i]);
+                c1[i] = _mm512_fmadd_ps(av, b1, c1[i]);
+            }
+        }
+    }
+
     /// `R × 32` panel: per depth step, two vector loads of `b` and `R` broadcasts of `a`.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
@@ -697,15 +728,13 @@ mod x86 {
         let mut c1 = [_mm512_setzero_ps(); R];
         let (l0, l1) = (mask16(readable), mask16(readable.saturating_sub(16)));
         if readable >= 32 {
-            for p in 0..k {
-                let bp = b.add(p * ldb);
-                let b0 = _mm512_loadu_ps(bp);
-                let b1 = _mm512_loadu_ps(bp.add(16));
-                for i in 0..R {
-                    let av = _mm512_set1_ps(*a.add(i * lda + p));
-                    c0[i] = _mm512_fmadd_ps(av, b0, c0[i]);
-                    c1[i] = _mm512_fmadd_ps(av, b1, c1[i]);
-                }
+            // Rows of plain B sit one `ldb` apart, often a page or more: beyond the hardware
+            // stride prefetchers' reach, so fetch PREFETCH_ROWS rows ahead. Packed panels
+            // (`ldb == NR`) stream contiguously and need no help.
+            if ldb > super::NR {
+                full_depth::<R, true>(a, lda, k, b, ldb, &mut c0, &mut c1);
+            } else {
+                full_depth::<R, false>(a, lda, k, b, ldb, &mut c0, &mut c1);
             }
         } else {
             for p in 0..k {
