@@ -47,10 +47,19 @@ pub fn bf16_round(v: f32) -> u16 {
 }
 
 crate::attention::kernels::multiversion! {
-/// `dst[i] = bf16_round(src[i])` (AVX-512 where available: 16 values per instruction).
-fn round_into(dst: &mut [u16], src: &[f32]) {
-    for (d, &v) in dst.iter_mut().zip(src) {
-        *d = bf16_round(v);
+/// One activation row into its tile row: element `p` of `src` goes to
+/// `dst[(p / TK)·T·TK + p % TK]` (the row's slot in each successive 16×32 tile), rounded to
+/// bf16; the rest of the last tile row and, for an empty `src` (a padding row), all tile rows
+/// `dst` reaches are zero.
+fn round_tile_row(dst: &mut [u16], src: &[f32]) {
+    for (s, out) in dst.chunks_mut(T * TK).enumerate() {
+        let out = &mut out[..TK];
+        let chunk = src.get(s * TK..).unwrap_or(&[]);
+        let chunk = &chunk[..chunk.len().min(TK)];
+        for (d, &v) in out.iter_mut().zip(chunk) {
+            *d = bf16_round(v);
+        }
+        out[chunk.len()..].fill(0);
     }
 }
 }
@@ -115,6 +124,18 @@ impl AmxWeights {
     /// load reads 16 consecutive lines); padding rows and depth are zero. Returns the padded
     /// row count (a multiple of 16).
     pub fn convert_rows(&self, x: &[f32], rows: usize, dst: &mut Vec<u16>) -> usize {
+        self.convert_rows_split(x, rows, dst, 1)
+    }
+
+    /// [`Self::convert_rows`] with the 16-row groups split into `parts` parts over the thread
+    /// team (`crate::team::par_parts`; serial inside a parallel section).
+    pub fn convert_rows_split(
+        &self,
+        x: &[f32],
+        rows: usize,
+        dst: &mut Vec<u16>,
+        parts: usize,
+    ) -> usize {
         let (k, kp) = (self.k, self.kp);
         assert!(
             x.len() >= rows * k,
@@ -122,16 +143,32 @@ impl AmxWeights {
             x.len()
         );
         let rp = rows.div_ceil(T).max(1) * T;
-        dst.clear();
+        // Old contents may stay: every element, padding included, is written below.
         dst.resize(rp * kp, 0);
-        for i in 0..rows {
-            let (g, r) = (i / T, i % T);
-            let src = &x[i * k..(i + 1) * k];
-            for (s, chunk) in src.chunks(TK).enumerate() {
-                let at = g * T * kp + s * T * TK + r * TK;
-                round_into(&mut dst[at..at + chunk.len()], chunk);
+        let groups = rp / T;
+        let parts = parts.clamp(1, groups);
+        let base = dst.as_mut_ptr() as usize;
+        crate::team::par_parts(parts, |part| {
+            let (g0, g1) = (groups * part / parts, groups * (part + 1) / parts);
+            // SAFETY: parts own disjoint row groups g0..g1 of `dst` (rp·kp elements).
+            let span = unsafe {
+                std::slice::from_raw_parts_mut(
+                    (base as *mut u16).add(g0 * T * kp),
+                    (g1 - g0) * T * kp,
+                )
+            };
+            for (gi, group) in span.chunks_exact_mut(T * kp).enumerate() {
+                for r in 0..T {
+                    let i = (g0 + gi) * T + r;
+                    let src = if i < rows {
+                        &x[i * k..(i + 1) * k]
+                    } else {
+                        &[][..]
+                    };
+                    round_tile_row(&mut group[r * TK..], src);
+                }
             }
-        }
+        });
         rp
     }
 
@@ -411,6 +448,34 @@ mod tests {
                         (g - want).abs() < 1e-4 * (k as f64).sqrt(),
                         "{rows}x{k}x{n} ({i},{j}): {g} vs {want}"
                     );
+                }
+            }
+        }
+    }
+
+    /// `convert_rows[_split]` lay rows out in tile order with zero padding, whatever the
+    /// buffer held before and however the row groups are split (no AMX needed).
+    #[test]
+    fn converted_rows_are_in_tile_order_with_zero_padding() {
+        let mut rng = Rng::new(3);
+        let mut xb = Vec::new();
+        // Larger first so later conversions reuse a buffer full of stale values.
+        for &(rows, k, parts) in &[(70, 300, 1), (33, 40, 3), (5, 9, 2), (16, 64, 4), (1, 1, 2)] {
+            let aw = AmxWeights::pack(&vec![0.0; 3 * k], 3, k);
+            let x = normal_tensor(&mut rng, &[rows, k], 0.0, 1.0);
+            let rp = aw.convert_rows_split(x.data(), rows, &mut xb, parts);
+            let kp = k.div_ceil(TK) * TK;
+            assert_eq!(rp, rows.div_ceil(T) * T);
+            assert_eq!(xb.len(), rp * kp);
+            for i in 0..rp {
+                for p in 0..kp {
+                    let at = (i / T) * T * kp + (p / TK) * T * TK + (i % T) * TK + p % TK;
+                    let want = if i < rows && p < k {
+                        bf16_round(x.data()[i * k + p])
+                    } else {
+                        0
+                    };
+                    assert_eq!(xb[at], want, "{rows}x{k} parts {parts}: row {i}, depth {p}");
                 }
             }
         }

@@ -264,7 +264,7 @@ impl PackedLinear {
         let bias = self.bias.as_deref();
         XB.with(|xb| {
             let mut xb = xb.borrow_mut();
-            aw.convert_rows(x, rows, &mut xb);
+            aw.convert_rows_split(x, rows, &mut xb, chunks);
             let xb: &[u16] = &xb;
             crate::team::par_parts(chunks, |c| {
                 let (lo, hi) = (units * c / chunks, units * (c + 1) / chunks);
