@@ -163,20 +163,81 @@ impl Mlp {
     }
 }
 
+/// Step-mode glue (norms, head splits) moving fewer floats than this runs on one thread.
+const PAR_MIN_FLOATS: usize = 1 << 16;
+
+/// Runs `f(lo, hi)` over ranges covering `0..items`: split across the thread team
+/// (`crosta_core::team`) when the job moves at least [`PAR_MIN_FLOATS`] floats, else once.
+pub(crate) fn split_items(items: usize, floats: usize, f: impl Fn(usize, usize) + Sync) {
+    let threads = crosta_core::threads::num_threads();
+    let parts = if floats >= PAR_MIN_FLOATS {
+        threads.min(items)
+    } else {
+        1
+    };
+    if parts <= 1 {
+        f(0, items);
+        return;
+    }
+    crosta_core::team::par_parts(parts, |p| f(items * p / parts, items * (p + 1) / parts));
+}
+
+/// A mutable slice shared with [`split_items`] parts that write disjoint ranges of it.
+#[derive(Clone, Copy)]
+pub(crate) struct SharedMut {
+    ptr: *mut f32,
+    len: usize,
+}
+// SAFETY: only used through `range`, whose callers write disjoint ranges.
+unsafe impl Send for SharedMut {}
+unsafe impl Sync for SharedMut {}
+
+impl SharedMut {
+    pub(crate) fn new(s: &mut [f32]) -> SharedMut {
+        SharedMut {
+            ptr: s.as_mut_ptr(),
+            len: s.len(),
+        }
+    }
+
+    /// Elements `lo..hi`.
+    ///
+    /// # Safety
+    /// No two live ranges overlap, and the slice outlives them.
+    #[allow(clippy::mut_from_ref)]
+    pub(crate) unsafe fn range(&self, lo: usize, hi: usize) -> &mut [f32] {
+        assert!(
+            lo <= hi && hi <= self.len,
+            "SharedMut: {lo}..{hi} of {}",
+            self.len
+        );
+        std::slice::from_raw_parts_mut(self.ptr.add(lo), hi - lo)
+    }
+}
+
 /// Step mode: `dst[r] = RMSNorm(src[r]) ⊙ w` for every row of width `w.len()` (as
-/// `ops::norm::rms_norm`, eps = `RMS_NORM_EPS`).
+/// `ops::norm::rms_norm`, eps = `RMS_NORM_EPS`); rows split over the team at large B.
 pub(crate) fn rms_rows(src: &[f32], w: &[f32], dst: &mut [f32]) {
     let d = w.len();
     if d == 0 {
         return;
     }
-    for (o, x) in dst.chunks_exact_mut(d).zip(src.chunks_exact(d)) {
-        let ms = x.iter().map(|&v| v * v).sum::<f32>() / d as f32;
-        let r = 1.0 / (ms + RMS_NORM_EPS).sqrt();
-        for ((o, &v), &wv) in o.iter_mut().zip(x).zip(w) {
-            *o = v * (r * wv);
+    let rows = (src.len() / d).min(dst.len() / d);
+    let out = SharedMut::new(dst);
+    split_items(rows, 2 * rows * d, |lo, hi| {
+        // SAFETY: parts own disjoint row ranges.
+        let dst = unsafe { out.range(lo * d, hi * d) };
+        for (o, x) in dst
+            .chunks_exact_mut(d)
+            .zip(src[lo * d..hi * d].chunks_exact(d))
+        {
+            let ms = x.iter().map(|&v| v * v).sum::<f32>() / d as f32;
+            let r = 1.0 / (ms + RMS_NORM_EPS).sqrt();
+            for ((o, &v), &wv) in o.iter_mut().zip(x).zip(w) {
+                *o = v * (r * wv);
+            }
         }
-    }
+    });
 }
 
 /// [`rms_rows`] in place.
@@ -195,7 +256,8 @@ pub(crate) fn rms_rows_inplace(x: &mut [f32], w: &[f32]) {
 }
 
 /// Step mode: token-layout rows `src[(b·X + x)·ld + off + h·dh ..][..dh]` → `dst`
-/// `[B,H,X,dh]` (the layout of the step caches); `dst.len()` = B·H·X·dh.
+/// `[B,H,X,dh]` (the layout of the step caches); `dst.len()` = B·H·X·dh. Envs split over
+/// the team at large B.
 pub(crate) fn heads_from_tokens(
     src: &[f32],
     ld: usize,
@@ -205,30 +267,42 @@ pub(crate) fn heads_from_tokens(
     dh: usize,
     dst: &mut [f32],
 ) {
-    let b = dst.len() / (h * x * dh).max(1);
-    for bi in 0..b {
-        for hh in 0..h {
-            for xi in 0..x {
-                let s = (bi * x + xi) * ld + off + hh * dh;
-                let d = ((bi * h + hh) * x + xi) * dh;
-                dst[d..d + dh].copy_from_slice(&src[s..s + dh]);
+    let per_env = h * x * dh;
+    let b = dst.len() / per_env.max(1);
+    let out = SharedMut::new(dst);
+    split_items(b, b * per_env, |b0, b1| {
+        // SAFETY: parts own disjoint env ranges.
+        let dst = unsafe { out.range(b0 * per_env, b1 * per_env) };
+        for bi in b0..b1 {
+            for hh in 0..h {
+                for xi in 0..x {
+                    let s = (bi * x + xi) * ld + off + hh * dh;
+                    let d = ((bi - b0) * h + hh) * x * dh + xi * dh;
+                    dst[d..d + dh].copy_from_slice(&src[s..s + dh]);
+                }
             }
         }
-    }
+    });
 }
 
-/// Step mode: `[B,H,X,dh]` → token layout `[B·X, H·dh]`.
+/// Step mode: `[B,H,X,dh]` → token layout `[B·X, H·dh]` (envs split over the team at large B).
 pub(crate) fn tokens_from_heads(src: &[f32], x: usize, h: usize, dh: usize, dst: &mut [f32]) {
-    let b = src.len() / (h * x * dh).max(1);
-    for bi in 0..b {
-        for hh in 0..h {
-            for xi in 0..x {
-                let s = ((bi * h + hh) * x + xi) * dh;
-                let d = (bi * x + xi) * h * dh + hh * dh;
-                dst[d..d + dh].copy_from_slice(&src[s..s + dh]);
+    let per_env = h * x * dh;
+    let b = src.len() / per_env.max(1);
+    let out = SharedMut::new(dst);
+    split_items(b, b * per_env, |b0, b1| {
+        // SAFETY: parts own disjoint env ranges.
+        let dst = unsafe { out.range(b0 * per_env, b1 * per_env) };
+        for bi in b0..b1 {
+            for hh in 0..h {
+                for xi in 0..x {
+                    let s = ((bi * h + hh) * x + xi) * dh;
+                    let d = ((bi - b0) * x + xi) * h * dh + hh * dh;
+                    dst[d..d + dh].copy_from_slice(&src[s..s + dh]);
+                }
             }
         }
-    }
+    });
 }
 
 /// `[B,T,X,d]` → `[B,H,T,X,d/H]`.
@@ -261,4 +335,60 @@ pub(crate) fn unstep_heads(g: &Graph, out: Tensor) -> Var {
     let (b, h, n, dh) = (s[0], s[1], s[2], s[3]);
     let t = out.permute(&[0, 2, 1, 3]).reshape(&[b, 1, n, h * dh]);
     g.constant(t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crosta_core::rng::{normal_tensor, Rng};
+
+    /// The step-mode glue equals its plain definition, at a size that splits over threads
+    /// (B = 64 envs, 16 tokens, 8 heads of 64: 2¹⁹ floats) and at one that does not.
+    #[test]
+    fn step_glue_matches_reference_split_or_not() {
+        let mut rng = Rng::new(11);
+        for &(b, x, h, dh) in &[(64, 16, 8, 64), (2, 3, 2, 4)] {
+            let d = h * dh;
+            let (ld, off) = (3 * d + 5, d + 2);
+            let src = normal_tensor(&mut rng, &[b * x * ld], 0.0, 1.0);
+            let src = src.data();
+            let mut heads = vec![f32::NAN; b * h * x * dh];
+            heads_from_tokens(src, ld, off, x, h, dh, &mut heads);
+            for bi in 0..b {
+                for hh in 0..h {
+                    for xi in 0..x {
+                        for j in 0..dh {
+                            assert_eq!(
+                                heads[((bi * h + hh) * x + xi) * dh + j],
+                                src[(bi * x + xi) * ld + off + hh * dh + j]
+                            );
+                        }
+                    }
+                }
+            }
+            let mut tokens = vec![f32::NAN; b * x * d];
+            tokens_from_heads(&heads, x, h, dh, &mut tokens);
+            for r in 0..b * x {
+                assert_eq!(
+                    &tokens[r * d..(r + 1) * d],
+                    &src[r * ld + off..r * ld + off + d]
+                );
+            }
+            let w = normal_tensor(&mut rng, &[d], 1.0, 0.1);
+            let mut normed = vec![f32::NAN; b * x * d];
+            rms_rows(&tokens, w.data(), &mut normed);
+            let mut inplace = tokens.clone();
+            rms_rows_inplace(&mut inplace, w.data());
+            assert_eq!(normed, inplace);
+            for r in 0..b * x {
+                let row = &tokens[r * d..(r + 1) * d];
+                let ms = row.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / d as f64;
+                let inv = 1.0 / (ms + RMS_NORM_EPS as f64).sqrt();
+                for j in 0..d {
+                    let want = row[j] as f64 * inv * w.data()[j] as f64;
+                    assert!((normed[r * d + j] as f64 - want).abs() < 1e-5 * (1.0 + want.abs()));
+                }
+            }
+        }
+    }
 }

@@ -13,8 +13,8 @@ use crate::config::{Arch, ModelConfig};
 use crate::encoder::{Encoder, EncoderStep};
 use crate::error::Result;
 use crate::nn::{
-    heads_from_tokens, merge_heads, rms_rows, split_heads, step_heads, tokens_from_heads,
-    unstep_heads, Act, Builder, Ctx, Linear, Mlp, RmsNorm,
+    heads_from_tokens, merge_heads, rms_rows, split_heads, split_items, step_heads,
+    tokens_from_heads, unstep_heads, Act, Builder, Ctx, Linear, Mlp, RmsNorm, SharedMut,
 };
 use crate::policy::{
     begin_step, check_seq, check_step, end_step, AttentionMaps, EpisodeState, Policy, SeqBatch,
@@ -588,10 +588,15 @@ impl DecoderPolicy {
     fn push_s(&self, ring: &mut [f32], s: &Tensor, steps: &[usize]) {
         let blk = self.cfg.n_heads * self.enc.n_tokens * self.cfg.head_dim();
         let cap = self.cfg.history + 1;
-        for (e, &t) in steps.iter().enumerate() {
-            let dst = (e * cap + t % cap) * blk;
-            ring[dst..dst + blk].copy_from_slice(&s.data()[e * blk..(e + 1) * blk]);
-        }
+        let out = SharedMut::new(ring);
+        split_items(steps.len(), steps.len() * blk, |e0, e1| {
+            for (e, &t) in steps.iter().enumerate().take(e1).skip(e0) {
+                let dst = (e * cap + t % cap) * blk;
+                // SAFETY: env e's ring slots are written by the part that owns e only.
+                unsafe { out.range(dst, dst + blk) }
+                    .copy_from_slice(&s.data()[e * blk..(e + 1) * blk]);
+            }
+        });
     }
 
     /// Per env `[H,|W|,N,N]` from the ring of s (cached mode).
