@@ -407,10 +407,32 @@ impl<T: Copy + Default> TensorOf<T> {
     }
 }
 
+/// `n` zero floats whose pages are already written.
+///
+/// `vec![0.0; n]` is `calloc`, whose fresh pages the kernel maps to the shared zero page on
+/// the first read; a kernel that then accumulates (`+=`) into them takes a second,
+/// copy-on-write fault per page, and that one flushes the TLB of every CPU running the
+/// process (an IPI per page). Measured: ~6% of a paper-config training step, in the STA
+/// backward's gradient buffers. Writing one float per page first maps each page once.
+pub fn zeroed_vec(n: usize) -> Vec<f32> {
+    let mut v = vec![0.0f32; n];
+    let p = v.as_mut_ptr();
+    // 1024 floats = one 4 KiB page; the last element covers the final partial page.
+    for i in (0..n).step_by(1024).chain(n.checked_sub(1)) {
+        // SAFETY: i < n; volatile so the store to known-zero memory is not elided.
+        unsafe { std::ptr::write_volatile(p.add(i), 0.0) };
+    }
+    v
+}
+
 impl Tensor {
-    /// A tensor of zeros.
+    /// A tensor of zeros (pages pre-faulted for writing: see [`zeroed_vec`]).
     pub fn zeros(shape: &[usize]) -> Tensor {
-        Tensor::full(shape, 0.0)
+        let s = Shape::new(shape).unwrap_or_else(|e| panic!("Tensor::zeros: {e}"));
+        TensorOf {
+            data: zeroed_vec(s.numel()),
+            shape: s,
+        }
     }
 
     /// A tensor of ones.

@@ -6,6 +6,7 @@ use super::kernels::{
     softmax_rows, softmax_rows_backward,
 };
 use super::sta_scale;
+use crate::tensor::zeroed_vec;
 use crate::Tensor;
 use rayon::prelude::*;
 
@@ -793,10 +794,10 @@ pub fn sta_backward_clamped(
     );
     let scale = sta_scale(d.dk, d.ds, history);
     let bh = d.b * d.h;
-    let mut dq = vec![0.0f32; q.numel()];
-    let mut dk = vec![0.0f32; k.numel()];
-    let mut ds = vec![0.0f32; s.numel()];
-    let mut dv = vec![0.0f32; v.numel()];
+    let mut dq = zeroed_vec(q.numel());
+    let mut dk = zeroed_vec(k.numel());
+    let mut ds = zeroed_vec(s.numel());
+    let mut dv = zeroed_vec(v.numel());
     let de_len = d.h * d.lags * d.n * d.ds;
     let head_e = d.lags * d.n * d.ds;
     let (cq, ck, cs, cv) = (
