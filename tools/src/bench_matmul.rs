@@ -29,7 +29,8 @@ pub struct Args {
     /// The PyTorch timing script (default: benches/torch_matmul.py of this checkout).
     #[arg(long, value_name = "FILE")]
     script: Option<PathBuf>,
-    /// Repeat the whole sweep N times (crosta and torch interleaved) and report medians.
+    /// Repeat the whole sweep N times (crosta and torch back to back per thread count) and
+    /// report medians.
     #[arg(long, default_value_t = 1, value_name = "N")]
     repeat: usize,
     /// Skip the PyTorch side.
@@ -130,8 +131,9 @@ fn measure_child(t: usize, args: &Args) -> Result<Vec<Row>> {
     serde_json::from_slice(&out.stdout).context("benchmark child printed bad JSON")
 }
 
-/// Runs the PyTorch script if a Python with torch is found; `None` (with a note) otherwise.
-fn measure_torch(args: &Args) -> Result<Option<Vec<Row>>> {
+/// Runs the PyTorch script at `t` threads if a Python with torch is found; `None` (with a
+/// note) otherwise.
+fn measure_torch(args: &Args, t: usize) -> Result<Option<Vec<Row>>> {
     let Some(py) = crate::pyenv::find_python(args.venv.as_deref()) else {
         eprintln!("note: no Python venv found (--venv / CROSTA_VENV); crosta rows only");
         return Ok(None);
@@ -147,9 +149,8 @@ fn measure_torch(args: &Args) -> Result<Option<Vec<Row>>> {
     if !script.is_file() {
         bail!("torch script {} not found (use --script)", script.display());
     }
-    let threads: Vec<String> = args.threads.iter().map(|t| t.to_string()).collect();
     let mut cmd = Command::new(&py);
-    cmd.arg(&script).args(["--threads", &threads.join(",")]);
+    cmd.arg(&script).args(["--threads", &t.to_string()]);
     if args.quick {
         cmd.arg("--quick");
     }
@@ -164,33 +165,58 @@ fn measure_torch(args: &Args) -> Result<Option<Vec<Row>>> {
     Ok(Some(rows))
 }
 
-/// Prints one line per crosta row, next to torch's row of the same layout (packed ↔ wt).
-fn print_table(rows: &[Row]) {
+/// Torch's row with the layout of crosta row `r` (packed ↔ wt), if measured.
+fn torch_twin<'a>(rows: &'a [Row], r: &Row) -> Option<&'a Row> {
+    let base = r.variant.split('-').next().unwrap_or("");
+    let tv = if base == "packed" { "wt" } else { base };
+    rows.iter().find(|t| {
+        t.imp == "torch"
+            && (t.m, t.k, t.n, t.threads) == (r.m, r.k, r.n, r.threads)
+            && t.variant == tv
+    })
+}
+
+/// Prints one line per crosta row next to torch's row of the same layout; `ratios[i]` is
+/// the ratio of crosta row `i` (in order of appearance).
+fn print_table(rows: &[Row], ratios: &[Option<f64>], sweeps: usize) {
     println!(
         "{:>4} {:>4} {:>5} {:>3}  {:<12} {:>8} {:>8} {:>6}",
         "m", "k", "n", "thr", "variant", "crosta", "torch", "ratio"
     );
-    for r in rows.iter().filter(|r| r.imp == "crosta") {
-        let base = r.variant.split('-').next().unwrap_or("");
-        let tv = if base == "packed" { "wt" } else { base };
-        let torch = rows.iter().find(|t| {
-            t.imp == "torch"
-                && (t.m, t.k, t.n, t.threads) == (r.m, r.k, r.n, r.threads)
-                && t.variant == tv
-        });
-        let (ts, ratio) = match torch {
-            Some(t) => (
-                format!("{:.1}", t.gflops),
-                format!("{:.2}", r.gflops / t.gflops),
-            ),
-            None => ("-".into(), "-".into()),
-        };
+    for (r, ratio) in rows.iter().filter(|r| r.imp == "crosta").zip(ratios) {
+        let ts = torch_twin(rows, r).map_or("-".into(), |t| format!("{:.1}", t.gflops));
+        let ratio = ratio.map_or("-".into(), |x| format!("{x:.2}"));
         println!(
             "{:>4} {:>4} {:>5} {:>3}  {:<12} {:>8.1} {:>8} {:>6}",
             r.m, r.k, r.n, r.threads, r.variant, r.gflops, ts, ratio
         );
     }
-    println!("(GFLOP/s, median of ~10 ms batches; ratio = crosta / torch, same layout)");
+    println!(
+        "(GFLOP/s, median of ~10 ms batches and of {sweeps} sweep(s); ratio = crosta / torch, same layout, \
+         the median over sweeps of each sweep's own ratio: crosta and torch run back to back per thread count)"
+    );
+}
+
+/// Per crosta row (in order of appearance), the median over sweeps of that sweep's
+/// crosta / torch ratio (rows matched by position; sweeps are identical).
+fn paired_ratios(runs: &[Vec<Row>]) -> Vec<Option<f64>> {
+    let crosta: Vec<usize> = (0..runs[0].len())
+        .filter(|&i| runs[0][i].imp == "crosta")
+        .collect();
+    crosta
+        .iter()
+        .map(|&i| {
+            let mut v: Vec<f64> = runs
+                .iter()
+                .filter_map(|rows| {
+                    let r = rows.get(i)?;
+                    Some(r.gflops / torch_twin(rows, r)?.gflops)
+                })
+                .collect();
+            v.sort_by(|a, b| a.total_cmp(b));
+            (!v.is_empty()).then(|| v[v.len() / 2])
+        })
+        .collect()
 }
 
 /// Per-row median GFLOP/s over repeated sweeps (rows matched by position; sweeps are identical).
@@ -220,20 +246,28 @@ pub fn run(args: Args) -> Result<()> {
     let mut runs: Vec<Vec<Row>> = Vec::new();
     let mut torch_ok = !args.no_torch;
     for _ in 0..args.repeat.max(1) {
-        let mut rows = Vec::new();
+        // Per thread count, crosta then torch right after: the machine's speed drifts over
+        // seconds, so each ratio compares measurements taken close together.
+        let (mut rows, mut torch_rows) = (Vec::new(), Vec::new());
         for &t in &args.threads {
             rows.extend(measure_child(t, &args)?);
-        }
-        if torch_ok {
-            match measure_torch(&args)? {
-                Some(t) => rows.extend(t),
-                None => torch_ok = false,
+            if torch_ok {
+                match measure_torch(&args, t)? {
+                    Some(r) => torch_rows.extend(r),
+                    None => torch_ok = false,
+                }
             }
         }
+        rows.extend(torch_rows);
         runs.push(rows);
     }
+    if !torch_ok {
+        for rows in &mut runs {
+            rows.retain(|r| r.imp == "crosta");
+        }
+    }
     let rows = median_rows(&runs);
-    print_table(&rows);
+    print_table(&rows, &paired_ratios(&runs), runs.len());
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&rows)?;
         std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))?;
