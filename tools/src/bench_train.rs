@@ -16,10 +16,11 @@
 //! `sta` (whose trainer masks by default) each window gets the trainer's temporal mask.
 //! Timing: warm-up steps, then the median over ≥ `min_reps` steps until `--budget` seconds.
 //!
-//! Torch children run with `OMP_WAIT_POLICY=PASSIVE` unless the environment sets the variable:
-//! with libgomp's default spin-waiting, 2 torch threads on a loaded 2-core machine were 2–20×
-//! slower than 1 thread (measured: small nohist 190 ms at 1 thread, 0.3–3.8 s at 2), which
-//! would flatter crosta; passive waiting is also what rayon's idle workers do (they sleep).
+//! Torch children run with PyTorch's own OpenMP defaults; `OMP_WAIT_POLICY` set in the
+//! environment passes through. Measured on this 2-core machine (sta, same run): the default
+//! (unset) behaves like `ACTIVE` (small 70.8 / 66.9 ms, paper 1307 / 1309 ms); `PASSIVE` made
+//! torch 1.4–3× slower (small 207 ms, paper 1809 ms) — an unfair baseline, so it is not the
+//! default (until session 5 it was).
 
 use crate::pyenv::{find_python, has_torch};
 use anyhow::{bail, Context, Result};
@@ -353,7 +354,7 @@ pub fn run(args: Args) -> Result<()> {
         args.task, spec.proprio_dim, spec.extero_dim, spec.action_dim, args.threads
     );
     if !args.no_torch {
-        let policy = std::env::var(OMP_WAIT).unwrap_or_else(|_| "PASSIVE".into());
+        let policy = std::env::var(OMP_WAIT).unwrap_or_else(|_| "unset (torch default)".into());
         eprintln!("torch children: {OMP_WAIT}={policy}");
     }
     let exe = std::env::current_exe().context("cannot locate the crosta executable")?;
@@ -388,7 +389,7 @@ pub fn run(args: Args) -> Result<()> {
         Some(_) => println!(
             "torch: {} threads, {OMP_WAIT}={}",
             args.threads,
-            std::env::var(OMP_WAIT).unwrap_or_else(|_| "PASSIVE".into())
+            std::env::var(OMP_WAIT).unwrap_or_else(|_| "unset (torch default)".into())
         ),
     }
     if let Some(path) = &args.json {
@@ -461,9 +462,6 @@ fn run_rows(
                     .args(["--budget", &args.budget.to_string()])
                     .args(["--min-reps", &min_reps.to_string()])
                     .args(["--warmup", &warmup.to_string()]);
-                if std::env::var_os(OMP_WAIT).is_none() {
-                    cmd.env(OMP_WAIT, "PASSIVE");
-                }
                 match child_row(
                     cmd,
                     &format!("torch_twin.py bench-train ({} {config})", arch.name()),
