@@ -32,7 +32,14 @@ impl BackwardOp for BinaryBackward {
         needs: &[bool],
     ) -> Vec<Option<Tensor>> {
         let (a, b) = (inputs[0], inputs[1]);
-        let red = |t: Tensor, like: &Tensor| ew::reduce_to_shape(&t, like.shape());
+        // Same shape: the gradient as is (no second copy); broadcast: summed down.
+        let red = |t: Tensor, like: &Tensor| {
+            if t.shape() == like.shape() {
+                t
+            } else {
+                ew::reduce_to_shape(&t, like.shape())
+            }
+        };
         let (da, db) = match self.0 {
             Binary::Add => (
                 needs[0].then(|| red(g.clone(), a)),

@@ -6,12 +6,13 @@
 #[inline(always)]
 pub fn exp_f32(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
-    // n = round(x / ln 2); r = x − n·ln 2 in two parts for accuracy.
-    // floor() by truncation and a correction (exact for |t| < 2³¹): `f32::floor` is a libm
-    // call on baseline x86-64 (no SSE4.1 `roundss`) and blocks vectorization.
-    let t = x * std::f32::consts::LOG2_E + 0.5;
-    let tr = (t as i32) as f32;
-    let n = if tr > t { tr - 1.0 } else { tr };
+    // n = round(x / ln 2) by the magic-number trick: adding 1.5·2²³ leaves the rounded
+    // integer in the low mantissa bits. No float→int conversion: Rust's saturating `as i32`
+    // is scalarized lane by lane (it was ~40% of the GELU-gradient loop), and `f32::floor`
+    // is a libm call on baseline x86-64. r = x − n·ln 2 in two parts for accuracy.
+    const MAGIC: f32 = 12_582_912.0;
+    let shifted = x * std::f32::consts::LOG2_E + MAGIC;
+    let n = shifted - MAGIC;
     let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
     let z = r * r;
     let mut y = 1.987_569_1e-4f32;
@@ -21,8 +22,9 @@ pub fn exp_f32(x: f32) -> f32 {
     y = y * r + 1.666_666_5e-1;
     y = y * r + 5.000_000_1e-1;
     let y = y * z + r + 1.0;
-    // 2^n through the exponent bits (n ∈ [−126, 127] after the clamp).
-    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // 2^n through the exponent bits (n ∈ [−126, 127] after the clamp; NaN stays NaN via y).
+    let ni = shifted.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
+    y * f32::from_bits(((ni + 127) as u32) << 23)
 }
 
 #[cfg(test)]
@@ -42,5 +44,7 @@ mod tests {
         assert!(worst < 5e-7, "exp_f32 worst relative error {worst}");
         assert!(exp_f32(-1000.0) < 1e-37 && exp_f32(-1000.0) >= 0.0);
         assert!(exp_f32(0.0) == 1.0);
+        assert!(exp_f32(f32::NAN).is_nan());
+        assert!(exp_f32(88.0).is_finite() && exp_f32(1000.0) > 1e38);
     }
 }
