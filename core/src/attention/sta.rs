@@ -2,7 +2,7 @@
 //! reassociated (prefix) form with its backward pass — no [T,T,N,N] tensor is ever built.
 
 use super::kernels::{
-    add_into, axpy, gemm_nn, gemm_nn_sum, gemm_nt, gemm_tn, go_parallel, multiversion, simd,
+    add_into, axpy, dot, gemm_nn, gemm_nn_sum, gemm_nt, gemm_tn, go_parallel, multiversion, simd,
     softmax_rows, softmax_rows_backward,
 };
 use super::sta_scale;
@@ -527,13 +527,13 @@ fn prefix_bwd_bh(
             dcp[mm * tl * ds + t * ds..][..ds].copy_from_slice(&dc[t * mds + mm * ds..][..ds]);
         }
     }
-    // E as [lags·ds, N] (rows indexed like the dC rows) for dA, as [N, lags·ds] for dE.
-    let mut ept = vec![0.0f32; rcu * ds * n];
+    // E as [N, lags·ds] (columns indexed like the dC rows): dA entries are dot products
+    // along it, and dE accumulates in the same layout.
+    let lw = rcu * ds;
+    let mut ent = vec![0.0f32; n * lw];
     for j in 0..rcu {
         for nn in 0..n {
-            for c in 0..ds {
-                ept[(j * ds + c) * n + nn] = x.e[j * nds + nn * ds + c];
-            }
+            ent[nn * lw + j * ds..][..ds].copy_from_slice(&x.e[j * nds + nn * ds..][..ds]);
         }
     }
     let mut dep = vec![0.0f32; n * rcu * ds];
@@ -581,7 +581,9 @@ fn prefix_bwd_bh(
         let w = rcu.min(tl - tau) * ds;
         for mm in 0..m {
             let dcr = &dcp[mm * tl * ds + tau * ds..][..w];
-            gemm_nn(&mut da[mm * n..(mm + 1) * n], dcr, &ept[..w * n], 1, w, n);
+            for nn in 0..n {
+                da[mm * n + nn] += dot(dcr, &ent[nn * lw..][..w]);
+            }
             for nn in 0..n {
                 axpy(&mut dep[nn * rcu * ds..][..w], a_tau[mm * n + nn], dcr);
             }
