@@ -421,6 +421,10 @@ mod tests {
             (256, 512, 2048),
             (512, 512, 512),
             (16 * 24, 512, 1536),
+            // Small-config training shapes (512 tokens per chunk, width 128, FFN 512).
+            (512, 128, 128),
+            (512, 128, 512),
+            (512, 512, 128),
         ] {
             for tb in [false, true] {
                 let a = rand(&[m, k], 1);
@@ -441,7 +445,7 @@ mod tests {
                                 k,
                                 n,
                                 false,
-                                false,
+                                tb,
                                 false,
                             );
                         }
