@@ -6,6 +6,7 @@ use crate::tensor::MAX_RANK;
 use crate::threads;
 use crate::Tensor;
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// The broadcast of two shapes (right-aligned; a dim of 1 stretches), or None if incompatible.
 pub fn broadcast_shape(a: &[usize], b: &[usize]) -> Option<Vec<usize>> {
@@ -235,15 +236,21 @@ fn go_parallel(n: usize) -> bool {
 /// `f` applied to every element, split over the rayon pool for large tensors (for costly `f`
 /// such as GELU; results are identical to the sequential map).
 pub fn map_par(t: &Tensor, f: impl Fn(f32) -> f32 + Sync + Send) -> Tensor {
-    let mut out = vec![0.0f32; t.numel()];
-    let run = |o: &mut [f32], x: &[f32]| map_loop(o, x, &f);
-    if go_parallel(t.numel()) {
-        out.par_chunks_mut(PAR_CHUNK)
+    let n = t.numel();
+    // Written once by the loop (no zero fill first).
+    let mut out = Vec::with_capacity(n);
+    let run = |o: &mut [MaybeUninit<f32>], x: &[f32]| map_loop(o, x, &f);
+    let spare = &mut out.spare_capacity_mut()[..n];
+    if go_parallel(n) {
+        spare
+            .par_chunks_mut(PAR_CHUNK)
             .zip(t.data().par_chunks(PAR_CHUNK))
             .for_each(|(o, x)| run(o, x));
     } else {
-        run(&mut out, t.data());
+        run(spare, t.data());
     }
+    // SAFETY: the loops above wrote all n elements.
+    unsafe { out.set_len(n) };
     Tensor::from_vec(out, t.shape())
 }
 
@@ -251,30 +258,41 @@ pub fn map_par(t: &Tensor, f: impl Fn(f32) -> f32 + Sync + Send) -> Tensor {
 /// (exp, erf: GELU and its gradient) then vectorize 16 wide with native rounding instead of
 /// calling libm's `floorf` per element.
 #[inline(always)]
-fn map_loop<F: Fn(f32) -> f32>(o: &mut [f32], x: &[f32], f: &F) {
+fn map_loop<F: Fn(f32) -> f32>(o: &mut [MaybeUninit<f32>], x: &[f32], f: &F) {
+    assert_eq!(o.len(), x.len());
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f,avx2,fma")]
-        unsafe fn fast<F: Fn(f32) -> f32>(o: &mut [f32], x: &[f32], f: &F) {
-            o.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x));
+        unsafe fn fast<F: Fn(f32) -> f32>(o: &mut [MaybeUninit<f32>], x: &[f32], f: &F) {
+            o.iter_mut().zip(x).for_each(|(o, &x)| {
+                o.write(f(x));
+            });
         }
         if has_avx512() {
             // SAFETY: AVX-512F was detected on this CPU.
             return unsafe { fast(o, x, f) };
         }
     }
-    o.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x));
+    o.iter_mut().zip(x).for_each(|(o, &x)| {
+        o.write(f(x));
+    });
 }
 
 /// `o[i] = f(x[i], y[i])`, compiled as [`map_loop`].
 #[inline(always)]
-fn zip_loop<F: Fn(f32, f32) -> f32>(o: &mut [f32], x: &[f32], y: &[f32], f: &F) {
+fn zip_loop<F: Fn(f32, f32) -> f32>(o: &mut [MaybeUninit<f32>], x: &[f32], y: &[f32], f: &F) {
+    assert!(o.len() == x.len() && o.len() == y.len());
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f,avx2,fma")]
-        unsafe fn fast<F: Fn(f32, f32) -> f32>(o: &mut [f32], x: &[f32], y: &[f32], f: &F) {
+        unsafe fn fast<F: Fn(f32, f32) -> f32>(
+            o: &mut [MaybeUninit<f32>],
+            x: &[f32],
+            y: &[f32],
+            f: &F,
+        ) {
             for ((o, &x), &y) in o.iter_mut().zip(x).zip(y) {
-                *o = f(x, y);
+                o.write(f(x, y));
             }
         }
         if has_avx512() {
@@ -283,7 +301,7 @@ fn zip_loop<F: Fn(f32, f32) -> f32>(o: &mut [f32], x: &[f32], y: &[f32], f: &F) 
         }
     }
     for ((o, &x), &y) in o.iter_mut().zip(x).zip(y) {
-        *o = f(x, y);
+        o.write(f(x, y));
     }
 }
 
@@ -296,16 +314,22 @@ pub fn zip_map_par(a: &Tensor, b: &Tensor, f: impl Fn(f32, f32) -> f32 + Sync + 
         a.shape(),
         b.shape()
     );
-    let mut out = vec![0.0f32; a.numel()];
-    let run = |o: &mut [f32], x: &[f32], y: &[f32]| zip_loop(o, x, y, &f);
-    if go_parallel(a.numel()) {
-        out.par_chunks_mut(PAR_CHUNK)
+    let n = a.numel();
+    // Written once by the loop (no zero fill first).
+    let mut out = Vec::with_capacity(n);
+    let run = |o: &mut [MaybeUninit<f32>], x: &[f32], y: &[f32]| zip_loop(o, x, y, &f);
+    let spare = &mut out.spare_capacity_mut()[..n];
+    if go_parallel(n) {
+        spare
+            .par_chunks_mut(PAR_CHUNK)
             .zip(a.data().par_chunks(PAR_CHUNK))
             .zip(b.data().par_chunks(PAR_CHUNK))
             .for_each(|((o, x), y)| run(o, x, y));
     } else {
-        run(&mut out, a.data(), b.data());
+        run(spare, a.data(), b.data());
     }
+    // SAFETY: the loops above wrote all n elements.
+    unsafe { out.set_len(n) };
     Tensor::from_vec(out, a.shape())
 }
 

@@ -275,7 +275,24 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Tensor {
     let rows = x.numel() / in_f.max(1);
     let mut shape = x.shape().to_vec();
     *shape.last_mut().unwrap() = out_f;
-    let mut out = Tensor::zeros(&shape);
+    // With a bias, start from the bias rows and accumulate the product onto them: one pass
+    // over the output instead of a zero fill, the product and a bias pass.
+    let mut out = match bias {
+        Some(b) => {
+            assert_eq!(
+                b.shape(),
+                &[out_f],
+                "linear: bias {:?} should be [{out_f}]",
+                b.shape()
+            );
+            let mut data = Vec::with_capacity(rows * out_f);
+            for _ in 0..rows {
+                data.extend_from_slice(b.data());
+            }
+            Tensor::from_vec(data, &shape)
+        }
+        None => Tensor::zeros(&shape),
+    };
     gemm_slices(
         out.data_mut(),
         x.data(),
@@ -285,21 +302,8 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Tensor {
         out_f,
         false,
         true,
-        false,
+        bias.is_some(),
     );
-    if let Some(b) = bias {
-        assert_eq!(
-            b.shape(),
-            &[out_f],
-            "linear: bias {:?} should be [{out_f}]",
-            b.shape()
-        );
-        for row in out.data_mut().chunks_mut(out_f) {
-            for (o, &bv) in row.iter_mut().zip(b.data()) {
-                *o += bv;
-            }
-        }
-    }
     out
 }
 
