@@ -1,6 +1,7 @@
 //! Normalizations over the last axis, as PyTorch's `nn.RMSNorm` and `nn.LayerNorm` (biased
 //! variance), with their backward kernels (shared by the autograd rules and fused layers).
 
+use crate::attention::kernels::{dot, multiversion};
 use crate::Tensor;
 
 /// Default RMSNorm eps used by crosta (PyTorch's `eps=None` would use f32 machine epsilon).
@@ -24,8 +25,10 @@ fn check(op: &str, x: &Tensor, p: &Tensor, what: &str) -> usize {
 }
 
 /// 1/√(mean(x²) + eps) of one row.
+#[inline(always)]
 fn rms_rstd(row: &[f32], eps: f32) -> f32 {
-    let ms = row.iter().map(|&v| v * v).sum::<f32>() / row.len() as f32;
+    // 16 partial sums (a plain `sum` of squares is a serial chain: floats do not reassociate).
+    let ms = dot(row, row) / row.len() as f32;
     1.0 / (ms + eps).sqrt()
 }
 
@@ -80,29 +83,49 @@ pub fn rms_norm_backward(x: &Tensor, weight: &Tensor, eps: f32, dy: &Tensor) -> 
     if d == 0 {
         return (dx, dw);
     }
-    let w = weight.data();
     let mut gh = vec![0.0f32; d];
-    let dwd = dw.data_mut();
+    rms_backward_rows(
+        x.data(),
+        dy.data(),
+        weight.data(),
+        eps,
+        dx.data_mut(),
+        dw.data_mut(),
+        &mut gh,
+    );
+    (dx, dw)
+}
+
+multiversion! {
+/// Rows of [`rms_norm_backward`]: `dx` overwritten, `dw` accumulated, `gh` a `[D]` scratch.
+fn rms_backward_rows(
+    x: &[f32],
+    dy: &[f32],
+    w: &[f32],
+    eps: f32,
+    dx: &mut [f32],
+    dw: &mut [f32],
+    gh: &mut [f32],
+) {
+    let d = w.len();
     for ((xr, gr), dxr) in x
-        .data()
         .chunks_exact(d)
-        .zip(dy.data().chunks_exact(d))
-        .zip(dx.data_mut().chunks_exact_mut(d))
+        .zip(dy.chunks_exact(d))
+        .zip(dx.chunks_exact_mut(d))
     {
         let r = rms_rstd(xr, eps);
-        let mut dot = 0.0f32;
-        for i in 0..d {
-            let xh = xr[i] * r;
-            gh[i] = gr[i] * w[i];
-            dot += gh[i] * xh;
-            dwd[i] += gr[i] * xh;
+        // Zipped iterators (no bounds checks) so the loops vectorize.
+        for (((h, dwi), (&g, &wi)), &xi) in gh.iter_mut().zip(dw.iter_mut()).zip(gr.iter().zip(w)).zip(xr) {
+            *h = g * wi;
+            *dwi += g * (xi * r);
         }
-        let c = dot / d as f32;
-        for i in 0..d {
-            dxr[i] = r * (gh[i] - xr[i] * r * c);
+        // mean(ĝ ⊙ x̂) = r · (ĝ · x) / D.
+        let c = r * dot(gh, xr) / d as f32;
+        for ((o, &h), &xi) in dxr.iter_mut().zip(gh.iter()).zip(xr) {
+            *o = r * (h - xi * r * c);
         }
     }
-    (dx, dw)
+}
 }
 
 /// Gradients of [`layer_norm`] w.r.t. x, weight and bias, given `dy`:
