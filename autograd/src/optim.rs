@@ -136,6 +136,9 @@ fn value_and_grad(p: &mut Param) -> Option<(&mut Tensor, &Tensor)> {
     Some((Arc::make_mut(value), g))
 }
 
+/// Parameter elements from which an AdamW step updates parameters on several threads.
+const PAR_MIN_ELEMENTS: usize = 1 << 16;
+
 struct AdamState {
     step: u64,
     exp_avg: Tensor,
@@ -212,30 +215,39 @@ impl Optimizer for AdamW {
         let b2f = self.betas.1;
         let one_m_b2 = (1.0 - b2) as f32;
         let eps = self.eps;
-        for (id, p) in store.iter_mut() {
+        let apply_decay = self.weight_decay != 0.0;
+        // States first (serially), then the element-wise updates over parameters in parallel:
+        // each parameter's update is independent, so results do not depend on the split.
+        let mut work: Vec<(&mut Tensor, &Tensor, &mut AdamState)> = Vec::new();
+        for ((_, p), slot) in store.iter_mut().zip(self.state.iter_mut()) {
             let Some((value, grad)) = value_and_grad(p) else {
                 continue;
             };
-            let st = self.state[id.0].get_or_insert_with(|| AdamState {
+            let st = slot.get_or_insert_with(|| AdamState {
                 step: 0,
                 exp_avg: Tensor::zeros(value.shape()),
                 exp_avg_sq: Tensor::zeros(value.shape()),
             });
             st.step += 1;
+            work.push((value, grad, st));
+        }
+        let update = |(value, grad, st): &mut (&mut Tensor, &Tensor, &mut AdamState)| {
             let t = st.step as f64;
             let bc1 = 1.0 - b1.powf(t);
             let bc2 = 1.0 - b2.powf(t);
             let neg_step_size = (-(lr / bc1)) as f32;
             let bc2_sqrt = bc2.sqrt() as f32;
-            let apply_decay = self.weight_decay != 0.0;
-            let m = st.exp_avg.data_mut();
-            let v = st.exp_avg_sq.data_mut();
+            let AdamState {
+                exp_avg,
+                exp_avg_sq,
+                ..
+            } = &mut **st;
             for (((x, &g), m), v) in value
                 .data_mut()
                 .iter_mut()
                 .zip(grad.data())
-                .zip(m.iter_mut())
-                .zip(v.iter_mut())
+                .zip(exp_avg.data_mut().iter_mut())
+                .zip(exp_avg_sq.data_mut().iter_mut())
             {
                 if apply_decay {
                     *x *= decay;
@@ -246,6 +258,13 @@ impl Optimizer for AdamW {
                 let denom = v.sqrt() / bc2_sqrt + eps;
                 *x += neg_step_size * (*m / denom);
             }
+        };
+        let elements: usize = work.iter().map(|(v, _, _)| v.numel()).sum();
+        if elements >= PAR_MIN_ELEMENTS && !crosta_core::threads::in_worker() {
+            use rayon::prelude::*;
+            work.par_iter_mut().for_each(update);
+        } else {
+            work.iter_mut().for_each(update);
         }
     }
 
