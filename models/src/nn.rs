@@ -255,6 +255,31 @@ pub(crate) fn rms_rows_inplace(x: &mut [f32], w: &[f32]) {
     }
 }
 
+/// Copies `b` envs' blocks of `dh` floats, one per (head, token), envs split over the team at
+/// large B: for env `bi`, head `hh`, token `xi`, `at(bi, hh, xi)` gives the block's offset in
+/// `src` and its offset within the env's `H·X·dh` span of `dst`.
+fn copy_env_blocks(
+    src: &[f32],
+    dst: &mut [f32],
+    (b, h, x, dh): (usize, usize, usize, usize),
+    at: impl Fn(usize, usize, usize) -> (usize, usize) + Sync,
+) {
+    let per_env = h * x * dh;
+    let out = SharedMut::new(dst);
+    split_items(b, b * per_env, |b0, b1| {
+        for bi in b0..b1 {
+            // SAFETY: parts own disjoint env ranges.
+            let env = unsafe { out.range(bi * per_env, (bi + 1) * per_env) };
+            for hh in 0..h {
+                for xi in 0..x {
+                    let (s, d) = at(bi, hh, xi);
+                    env[d..d + dh].copy_from_slice(&src[s..s + dh]);
+                }
+            }
+        }
+    });
+}
+
 /// Step mode: token-layout rows `src[(b·X + x)·ld + off + h·dh ..][..dh]` → `dst`
 /// `[B,H,X,dh]` (the layout of the step caches); `dst.len()` = B·H·X·dh. Envs split over
 /// the team at large B.
@@ -267,41 +292,17 @@ pub(crate) fn heads_from_tokens(
     dh: usize,
     dst: &mut [f32],
 ) {
-    let per_env = h * x * dh;
-    let b = dst.len() / per_env.max(1);
-    let out = SharedMut::new(dst);
-    split_items(b, b * per_env, |b0, b1| {
-        // SAFETY: parts own disjoint env ranges.
-        let dst = unsafe { out.range(b0 * per_env, b1 * per_env) };
-        for bi in b0..b1 {
-            for hh in 0..h {
-                for xi in 0..x {
-                    let s = (bi * x + xi) * ld + off + hh * dh;
-                    let d = ((bi - b0) * h + hh) * x * dh + xi * dh;
-                    dst[d..d + dh].copy_from_slice(&src[s..s + dh]);
-                }
-            }
-        }
+    let b = dst.len() / (h * x * dh).max(1);
+    copy_env_blocks(src, dst, (b, h, x, dh), |bi, hh, xi| {
+        ((bi * x + xi) * ld + off + hh * dh, (hh * x + xi) * dh)
     });
 }
 
 /// Step mode: `[B,H,X,dh]` → token layout `[B·X, H·dh]` (envs split over the team at large B).
 pub(crate) fn tokens_from_heads(src: &[f32], x: usize, h: usize, dh: usize, dst: &mut [f32]) {
-    let per_env = h * x * dh;
-    let b = src.len() / per_env.max(1);
-    let out = SharedMut::new(dst);
-    split_items(b, b * per_env, |b0, b1| {
-        // SAFETY: parts own disjoint env ranges.
-        let dst = unsafe { out.range(b0 * per_env, b1 * per_env) };
-        for bi in b0..b1 {
-            for hh in 0..h {
-                for xi in 0..x {
-                    let s = ((bi * h + hh) * x + xi) * dh;
-                    let d = ((bi - b0) * x + xi) * h * dh + hh * dh;
-                    dst[d..d + dh].copy_from_slice(&src[s..s + dh]);
-                }
-            }
-        }
+    let b = src.len() / (h * x * dh).max(1);
+    copy_env_blocks(src, dst, (b, h, x, dh), |bi, hh, xi| {
+        (((bi * h + hh) * x + xi) * dh, (xi * h + hh) * dh)
     });
 }
 
