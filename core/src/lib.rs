@@ -5,6 +5,7 @@
 //! Every kernel has a naive oracle in its tests.
 
 pub mod attention;
+pub mod block_cache;
 pub mod error;
 pub mod ops;
 pub mod rng;

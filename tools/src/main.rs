@@ -18,6 +18,11 @@ mod pyenv;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
+/// Large freed blocks are kept for reuse (see `crosta_core::block_cache`): a training step
+/// frees and reallocates its whole activation set every step.
+#[global_allocator]
+static ALLOCATOR: crosta_core::block_cache::BlockCache = crosta_core::block_cache::BlockCache;
+
 /// crosta: State Transition Attention policies on the CPU.
 #[derive(Parser)]
 #[command(name = "crosta", version, about)]
