@@ -14,6 +14,10 @@ const PAR_THRESHOLD: usize = 1 << 22;
 /// policy shapes; see `crosta bench matmul`).
 pub const SKINNY_ROWS: usize = 32;
 
+/// Output size (m·n) from which a transposed-lhs product goes to the packed kernel (see
+/// `resolve`); below it (128×128, 32×128, 64×64) faer was as fast or faster.
+const TRANSPOSED_PACK_MIN_OUTPUT: usize = 1 << 16;
+
 /// Which implementation [`gemm_slices_with`] uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Backend {
@@ -47,8 +51,20 @@ impl Backend {
             {
                 Backend::Packed
             }
+            // A transposed lhs (the weight gradient dYᵀ·X of every linear) through faer ran at
+            // 64–112 GFLOP/s on one core at the paper config's shapes; packing its blocks for
+            // the panel kernel gave 106–140 (`transposed_lhs_timings`, best-of-15).
+            Backend::Auto
+                if ta
+                    && m * n >= TRANSPOSED_PACK_MIN_OUTPUT
+                    && k >= 64
+                    && detected_isa() == Isa::Avx512 =>
+            {
+                Backend::Packed
+            }
             Backend::Auto => Backend::Faer,
-            Backend::Kernel | Backend::Packed if ta => Backend::Faer,
+            Backend::Kernel if ta => Backend::Faer,
+            Backend::Packed if ta && detected_isa() != Isa::Avx512 => Backend::Faer,
             b => b,
         }
     }
@@ -116,7 +132,7 @@ pub fn gemm_slices_with(
         }
         Backend::Packed => {
             let parallel = !in_worker() && num_threads() > 1;
-            pack_and_gemm(dst, a, b, m, k, n, tb, accumulate, parallel);
+            pack_and_gemm(dst, a, b, m, k, n, ta, tb, accumulate, parallel);
         }
         Backend::Gemm => {
             // Element (i, p) of op(a) sits at i·rs + p·cs; likewise op(b)'s (p, j).
@@ -354,6 +370,8 @@ mod tests {
             // Above PAR_MIN_FLOPS: the threaded splits (per-thread packing) run.
             (20, 300, 400),
             (90, 200, 170),
+            // Several row and depth blocks with ragged ends (the transposed-lhs packing).
+            (300, 530, 70),
         ];
         let backends = [
             Backend::Auto,
@@ -469,6 +487,58 @@ mod tests {
                     line.join("  ")
                 );
             }
+        }
+    }
+
+    /// Timings behind the transposed-lhs rule in [`Backend::resolve`] (one thread, the
+    /// data-parallel trainer's case): faer reading `op(a) = aᵀ` against the packed kernel on
+    /// packed A blocks, on the weight-gradient shapes `[out, rows, in]` of the paper and small
+    /// configs.
+    /// `RAYON_NUM_THREADS=1 cargo test --release -p crosta-core transposed_lhs_timings -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn transposed_lhs_timings() {
+        use std::time::Instant;
+        for &(m, k, n) in &[
+            (512, 2048, 512),
+            (2048, 512, 512),
+            (512, 512, 512),
+            (512, 512, 2048),
+            (128, 512, 128),
+            (512, 512, 128),
+            (128, 512, 512),
+            (32, 512, 128),
+            (64, 64, 64),
+        ] {
+            let a = rand(&[k, m], 1);
+            let b = rand(&[k, n], 2);
+            let mut out = vec![0.0f32; m * n];
+            let mut best = [f64::MAX; 2];
+            for _ in 0..15 {
+                for (i, be) in [Backend::Faer, Backend::Packed].into_iter().enumerate() {
+                    let t0 = Instant::now();
+                    gemm_slices_with(
+                        be,
+                        &mut out,
+                        a.data(),
+                        b.data(),
+                        m,
+                        k,
+                        n,
+                        true,
+                        false,
+                        false,
+                    );
+                    best[i] = best[i].min(t0.elapsed().as_secs_f64());
+                }
+            }
+            let gf = |t: f64| 2.0 * (m * k * n) as f64 / t / 1e9;
+            eprintln!(
+                "{m}x{k}x{n} ta: faer {:.1}  packed {:.1} GFLOP/s (auto: {:?})",
+                gf(best[0]),
+                gf(best[1]),
+                Backend::Auto.resolve(m, k, n, true, false)
+            );
         }
     }
 }

@@ -133,7 +133,7 @@ pub(crate) unsafe fn panel_gemm(
             let mut i = 0;
             while i < m {
                 let r = rb.min(m - i);
-                x86::panel512(
+                x86::panel512::<false>(
                     r,
                     a.add(i * lda),
                     lda,
@@ -189,6 +189,67 @@ pub(crate) unsafe fn panel_gemm(
                 }
             }
         }
+    }
+}
+
+/// Copies the `mc×kc` block of a transposed `a` (`k×m` storage, element (i, p) at
+/// `a[p·lda + i]`) into `dst` as row blocks of `row_block(mc, 12)` rows: block `[i, i + r)` at
+/// `dst[i·kc..]`, depth-major (`r` contiguous values per depth step), which is the order the
+/// broadcasts of the `R×32` kernel read. Contiguous 12-float runs, so no transposition: the
+/// in-place layout would instead step `lda` floats per depth step, a power-of-two stride at
+/// typical widths that keeps the block from staying in L1.
+///
+/// # Safety
+/// `a` covers `kc` depth rows of stride `lda` from the block origin, `mc` wide; `dst` `mc·kc`.
+unsafe fn pack_a_transposed(dst: *mut f32, a: *const f32, lda: usize, mc: usize, kc: usize) {
+    let rb = row_block(mc, 12);
+    let mut i = 0;
+    while i < mc {
+        let r = rb.min(mc - i);
+        let blk = dst.add(i * kc);
+        for p in 0..kc {
+            std::ptr::copy_nonoverlapping(a.add(p * lda + i), blk.add(p * r), r);
+        }
+        i += r;
+    }
+}
+
+/// [`panel_gemm`] on an A block packed by [`pack_a_transposed`]; AVX-512 only
+/// (`Backend::resolve` sends other ISAs elsewhere).
+///
+/// # Safety
+/// As [`panel_gemm`]; AVX-512F must be available.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn panel_gemm_packed_a(
+    a: *const f32,
+    m: usize,
+    k: usize,
+    b: *const f32,
+    ldb: usize,
+    ncols: usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+) {
+    let rb = row_block(m, 12);
+    let mut i = 0;
+    while i < m {
+        let r = rb.min(m - i);
+        x86::panel512::<true>(
+            r,
+            a.add(i * k),
+            r,
+            k,
+            b,
+            ldb,
+            NR,
+            ncols,
+            c.add(i * ldc),
+            ldc,
+            accumulate,
+        );
+        i += r;
     }
 }
 
@@ -492,8 +553,9 @@ fn pack_into(dst: &mut [f32], b: &[f32], k: usize, n: usize, tb: bool) {
     pack_panels(dst, b, k, n, tb, 0, n.div_ceil(NR));
 }
 
-/// `dst (+)= a · op(b)` by packing B into a reused thread-local buffer, then the blocked
-/// panel kernel (pays `k·n` copies per call; meant for many rows). When the product is split
+/// `dst (+)= op(a) · op(b)` by packing B into a reused thread-local buffer, then the blocked
+/// panel kernel (pays `k·n` copies per call; meant for many rows). A transposed `a` (`ta`,
+/// AVX-512 only) is read in place. When the product is split
 /// over threads, each thread packs the panels of its own column range, so the copies run in
 /// parallel too and nothing is shared but the (read-only) operands.
 #[allow(clippy::too_many_arguments)]
@@ -504,6 +566,7 @@ pub(crate) fn pack_and_gemm(
     m: usize,
     k: usize,
     n: usize,
+    ta: bool,
     tb: bool,
     accumulate: bool,
     parallel: bool,
@@ -516,6 +579,10 @@ pub(crate) fn pack_and_gemm(
         return;
     }
     let isa = detected_isa();
+    assert!(
+        !ta || isa == Isa::Avx512,
+        "packed product with transposed lhs needs AVX-512"
+    );
     BUF.with(|buf| {
         let mut buf = buf.borrow_mut();
         let units = n.div_ceil(NR);
@@ -536,7 +603,7 @@ pub(crate) fn pack_and_gemm(
                 let panels =
                     std::slice::from_raw_parts_mut(bp.0.add(lo * k * NR), (hi - lo) * k * NR);
                 pack_panels(panels, b, k, n, tb, lo, hi);
-                blocked_chunk(isa, bp.0, n, k, xp.0, m, cp.0, accumulate, lo, hi);
+                blocked_chunk(isa, bp.0, n, k, xp.0, ta, m, cp.0, accumulate, lo, hi);
             }
         });
     });
@@ -584,17 +651,17 @@ fn packed_matmul(
     for_chunks(units, chunks, |lo, hi| {
         let (xp, bp, cp) = (xp, bp, cp);
         // SAFETY: chunks write disjoint column ranges of out.
-        unsafe { blocked_chunk(isa, bp.0, n, k, xp.0, rows, cp.0, accumulate, lo, hi) };
+        unsafe { blocked_chunk(isa, bp.0, n, k, xp.0, false, rows, cp.0, accumulate, lo, hi) };
     });
 }
 
 /// Panels `lo..hi` of `out[rows×n] (+)= x[rows×k] · B` (B packed at `b`): blocked loops so a
 /// KC-deep slice of a panel (32 KiB) stays in L1 and an MC×KC block of x in L2 while the
-/// panels of this chunk stream past.
+/// panels of this chunk stream past. With `tx`, `x` is stored transposed (`k×rows`).
 ///
 /// # Safety
 /// `b` holds all `ceil(n/NR)` panels (at least `lo..hi`), `x` `rows×k`, `out` `rows×n`; `isa`
-/// is available.
+/// is available, and is AVX-512 when `tx`.
 #[allow(clippy::too_many_arguments)]
 unsafe fn blocked_chunk(
     isa: Isa,
@@ -602,37 +669,47 @@ unsafe fn blocked_chunk(
     n: usize,
     k: usize,
     x: *const f32,
+    tx: bool,
     rows: usize,
     out: *mut f32,
     accumulate: bool,
     lo: usize,
     hi: usize,
 ) {
-    for k0 in (0..k).step_by(KC) {
-        let kc = KC.min(k - k0);
-        let acc = accumulate || k0 > 0;
-        for i0 in (0..rows).step_by(MC) {
-            let mc = MC.min(rows - i0);
-            for pnl in lo..hi {
-                let j0 = pnl * NR;
-                let w = NR.min(n - j0);
-                panel_gemm(
-                    isa,
-                    x.add(i0 * k + k0),
-                    k,
-                    mc,
-                    kc,
-                    b.add(pnl * k * NR + k0 * NR),
-                    NR,
-                    w,
-                    true,
-                    out.add(i0 * n + j0),
-                    n,
-                    acc,
-                );
+    thread_local! {
+        static A_BLOCK: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+    A_BLOCK.with(|ablock| {
+        let mut ablock = ablock.borrow_mut();
+        if tx && ablock.len() < MC * KC {
+            ablock.resize(MC * KC, 0.0);
+        }
+        for k0 in (0..k).step_by(KC) {
+            let kc = KC.min(k - k0);
+            let acc = accumulate || k0 > 0;
+            for i0 in (0..rows).step_by(MC) {
+                let mc = MC.min(rows - i0);
+                if tx {
+                    pack_a_transposed(ablock.as_mut_ptr(), x.add(k0 * rows + i0), rows, mc, kc);
+                }
+                for pnl in lo..hi {
+                    let j0 = pnl * NR;
+                    let w = NR.min(n - j0);
+                    let bp = b.add(pnl * k * NR + k0 * NR);
+                    let cp = out.add(i0 * n + j0);
+                    if tx {
+                        #[cfg(target_arch = "x86_64")]
+                        panel_gemm_packed_a(ablock.as_ptr(), mc, kc, bp, NR, w, cp, n, acc);
+                        #[cfg(not(target_arch = "x86_64"))]
+                        unreachable!("transposed packed products need AVX-512");
+                    } else {
+                        let xa = x.add(i0 * k + k0);
+                        panel_gemm(isa, xa, k, mc, kc, bp, NR, w, true, cp, n, acc);
+                    }
+                }
             }
         }
-    }
+    });
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -642,9 +719,10 @@ mod x86 {
     #![allow(clippy::needless_range_loop)]
     use std::arch::x86_64::*;
 
-    /// Dispatches `r` (1..=12) rows to the AVX-512 `R×32` kernel.
+    /// Dispatches `r` (1..=12) rows to the AVX-512 `R×32` kernel. With `TA`, `a` is
+    /// depth-major: element (i, p) at `a[p·lda + i]`.
     #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn panel512(
+    pub(super) unsafe fn panel512<const TA: bool>(
         r: usize,
         a: *const f32,
         lda: usize,
@@ -660,7 +738,7 @@ mod x86 {
         macro_rules! go {
             ($($n:literal)*) => {
                 match r {
-                    $($n => mk512::<$n>(a, lda, k, b, ldb, readable, ncols, c, ldc, acc),)*
+                    $($n => mk512::<$n, TA>(a, lda, k, b, ldb, readable, ncols, c, ldc, acc),)*
                     _ => unreachable!(),
                 }
             };
@@ -683,7 +761,7 @@ mod x86 {
 
     /// The depth loop of [`mk512`] over a fully readable 32-column panel.
     #[inline(always)]
-    unsafe fn full_depth<const R: usize, const PREFETCH: bool>(
+    unsafe fn full_depth<const R: usize, const PREFETCH: bool, const TA: bool>(
         a: *const f32,
         lda: usize,
         k: usize,
@@ -702,17 +780,28 @@ mod x86 {
             let b0 = _mm512_loadu_ps(bp);
             let b1 = _mm512_loadu_ps(bp.add(16));
             for i in 0..R {
-                let av = _mm512_set1_ps(*a.add(i * lda + p));
+                let av = _mm512_set1_ps(a_at::<TA>(a, lda, i, p));
                 c0[i] = _mm512_fmadd_ps(av, b0, c0[i]);
                 c1[i] = _mm512_fmadd_ps(av, b1, c1[i]);
             }
         }
     }
 
+    /// Element (i, p) of `a`: row-major with row stride `lda`, or with `TA` depth-major
+    /// (depth stride `lda`).
+    #[inline(always)]
+    unsafe fn a_at<const TA: bool>(a: *const f32, lda: usize, i: usize, p: usize) -> f32 {
+        if TA {
+            *a.add(p * lda + i)
+        } else {
+            *a.add(i * lda + p)
+        }
+    }
+
     /// `R × 32` panel: per depth step, two vector loads of `b` and `R` broadcasts of `a`.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn mk512<const R: usize>(
+    unsafe fn mk512<const R: usize, const TA: bool>(
         a: *const f32,
         lda: usize,
         k: usize,
@@ -732,9 +821,9 @@ mod x86 {
             // stride prefetchers' reach, so fetch PREFETCH_ROWS rows ahead. Packed panels
             // (`ldb == NR`) stream contiguously and need no help.
             if ldb > super::NR {
-                full_depth::<R, true>(a, lda, k, b, ldb, &mut c0, &mut c1);
+                full_depth::<R, true, TA>(a, lda, k, b, ldb, &mut c0, &mut c1);
             } else {
-                full_depth::<R, false>(a, lda, k, b, ldb, &mut c0, &mut c1);
+                full_depth::<R, false, TA>(a, lda, k, b, ldb, &mut c0, &mut c1);
             }
         } else {
             for p in 0..k {
@@ -742,7 +831,7 @@ mod x86 {
                 let b0 = _mm512_maskz_loadu_ps(l0, bp);
                 let b1 = _mm512_maskz_loadu_ps(l1, bp.add(16));
                 for i in 0..R {
-                    let av = _mm512_set1_ps(*a.add(i * lda + p));
+                    let av = _mm512_set1_ps(a_at::<TA>(a, lda, i, p));
                     c0[i] = _mm512_fmadd_ps(av, b0, c0[i]);
                     c1[i] = _mm512_fmadd_ps(av, b1, c1[i]);
                 }
