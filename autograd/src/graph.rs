@@ -255,4 +255,9 @@ impl Gradients {
     pub fn param_grads(&self) -> Vec<(ParamId, &Tensor)> {
         self.param_grads.iter().map(|(id, g)| (*id, g)).collect()
     }
+
+    /// [`Gradients::param_grads`], owned (the rest of the pass is dropped).
+    pub fn into_param_grads(self) -> Vec<(ParamId, Tensor)> {
+        self.param_grads
+    }
 }

@@ -14,6 +14,7 @@ pub use gradcheck::{assert_gradcheck, gradcheck, GradcheckOpts};
 pub use graph::{BackwardOp, Gradients, Graph, Var};
 pub use io::{save_safetensors, SafeFile, SafeWriter, TensorEntry, OPTIM_PREFIX};
 pub use optim::{
-    clip_grad_norm, load_checkpoint, save_checkpoint, AdamW, Optimizer, Sgd, WarmupCosine,
+    clip_coefficient, clip_grad_norm, grad_norm, load_checkpoint, save_checkpoint, AdamW,
+    Optimizer, Sgd, WarmupCosine,
 };
 pub use params::{Param, ParamId, ParamStore};

@@ -6,7 +6,7 @@
 
 use crate::error::{AutogradError, Result};
 use crate::io::{SafeFile, SafeWriter, TensorEntry, OPTIM_PREFIX};
-use crate::params::{Param, ParamStore};
+use crate::params::{Param, ParamStore, PAR_MIN_ELEMENTS};
 use crosta_core::Tensor;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -136,9 +136,6 @@ fn value_and_grad(p: &mut Param) -> Option<(&mut Tensor, &Tensor)> {
     Some((Arc::make_mut(value), g))
 }
 
-/// Parameter elements from which an AdamW step updates parameters on several threads.
-const PAR_MIN_ELEMENTS: usize = 1 << 16;
-
 struct AdamState {
     step: u64,
     exp_avg: Tensor,
@@ -196,15 +193,13 @@ impl AdamW {
     pub fn steps(&self) -> u64 {
         self.steps
     }
-}
 
-impl Optimizer for AdamW {
-    fn kind(&self) -> &'static str {
-        "adamw"
-    }
-
-    fn step(&mut self, store: &mut ParamStore) {
+    /// One update with every gradient multiplied by `grad_scale` first: the same result as
+    /// scaling the gradients in place (e.g. by [`clip_grad_norm`]) and then stepping, without
+    /// the separate pass over them. [`Optimizer::step`] is this with a scale of 1.
+    pub fn step_with_grad_scale(&mut self, store: &mut ParamStore, grad_scale: f32) {
         self.steps += 1;
+
         if self.state.len() < store.len() {
             self.state.resize_with(store.len(), || None);
         }
@@ -242,13 +237,16 @@ impl Optimizer for AdamW {
                 exp_avg_sq,
                 ..
             } = &mut **st;
-            for (((x, &g), m), v) in value
+            for (((x, &g0), m), v) in value
                 .data_mut()
                 .iter_mut()
                 .zip(grad.data())
                 .zip(exp_avg.data_mut().iter_mut())
                 .zip(exp_avg_sq.data_mut().iter_mut())
             {
+                // Clipping's factor, applied here instead of in a pass of its own (`g0·1` is
+                // `g0`, so an unscaled step is unchanged).
+                let g = g0 * grad_scale;
                 if apply_decay {
                     *x *= decay;
                 }
@@ -266,6 +264,16 @@ impl Optimizer for AdamW {
         } else {
             work.iter_mut().for_each(update);
         }
+    }
+}
+
+impl Optimizer for AdamW {
+    fn kind(&self) -> &'static str {
+        "adamw"
+    }
+
+    fn step(&mut self, store: &mut ParamStore) {
+        self.step_with_grad_scale(store, 1.0);
     }
 
     fn lr(&self) -> f32 {
@@ -515,18 +523,55 @@ impl Optimizer for Sgd {
     }
 }
 
-/// Scales all gradients so their global L2 norm is at most `max_norm`, like
-/// `torch.nn.utils.clip_grad_norm_`: coefficient `max_norm / (norm + 1e-6)`, applied when
-/// below 1. Returns the norm before clipping (check it with `is_finite` to detect blow-ups).
-pub fn clip_grad_norm(store: &mut ParamStore, max_norm: f32) -> f32 {
-    let sq: f64 = store
-        .iter()
-        .filter_map(|(_, p)| p.grad.as_ref())
-        .flat_map(|g| g.data().iter())
-        .map(|&x| (x as f64) * (x as f64))
-        .sum();
-    let norm = sq.sqrt() as f32;
+/// Global L2 norm of all gradients. Each parameter's sum of squares is taken in f64 on its
+/// own (in parallel over parameters), and those sums are added in parameter order, so the
+/// result does not depend on the thread count.
+pub fn grad_norm(store: &ParamStore) -> f32 {
+    let grads: Vec<&Tensor> = store.iter().filter_map(|(_, p)| p.grad.as_ref()).collect();
+    let sum_sq = |g: &&Tensor| -> f64 {
+        // Eight f64 lanes, so the loop vectorizes; the tail is added after.
+        let mut lanes = [0.0f64; 8];
+        let chunks = g.data().chunks_exact(8);
+        let tail: f64 = chunks
+            .remainder()
+            .iter()
+            .map(|&x| (x as f64) * (x as f64))
+            .sum();
+        for c in chunks {
+            for (l, &x) in lanes.iter_mut().zip(c) {
+                *l += (x as f64) * (x as f64);
+            }
+        }
+        lanes.iter().sum::<f64>() + tail
+    };
+    let elements: usize = grads.iter().map(|g| g.numel()).sum();
+    let sums: Vec<f64> = if elements >= PAR_MIN_ELEMENTS && !crosta_core::threads::in_worker() {
+        use rayon::prelude::*;
+        grads.par_iter().map(sum_sq).collect()
+    } else {
+        grads.iter().map(sum_sq).collect()
+    };
+    sums.iter().sum::<f64>().sqrt() as f32
+}
+
+/// The factor `torch.nn.utils.clip_grad_norm_` scales gradients of global norm `norm` by:
+/// `max_norm / (norm + 1e-6)` when that is below 1, else 1.
+pub fn clip_coefficient(norm: f32, max_norm: f32) -> f32 {
     let coef = max_norm / (norm + 1e-6);
+    if coef < 1.0 {
+        coef
+    } else {
+        1.0
+    }
+}
+
+/// Scales all gradients so their global L2 norm is at most `max_norm`, like
+/// `torch.nn.utils.clip_grad_norm_` ([`clip_coefficient`]). Returns the norm before clipping
+/// (check it with `is_finite` to detect blow-ups). [`AdamW::step_with_grad_scale`] applies
+/// the same factor inside its update, without this extra pass over the gradients.
+pub fn clip_grad_norm(store: &mut ParamStore, max_norm: f32) -> f32 {
+    let norm = grad_norm(store);
+    let coef = clip_coefficient(norm, max_norm);
     if coef < 1.0 {
         for (_, p) in store.iter_mut() {
             if let Some(g) = p.grad.as_mut() {
@@ -774,6 +819,47 @@ mod tests {
         // no grads at all
         let mut e = store_with(&init());
         assert_eq!(clip_grad_norm(&mut e, 1.0), 0.0);
+    }
+
+    #[test]
+    fn optim_grad_norm_parallel_matches_f64_and_scaled_step_matches_clip_then_step() {
+        // Large enough (3 × 2^16 elements) for the parallel paths, with ragged lengths.
+        let values = vec![
+            Tensor::from_fn(&[300, 257], |i| (i % 97) as f32 * 0.01 - 0.4),
+            Tensor::from_fn(&[7], |i| i as f32 * 0.1),
+            Tensor::from_fn(&[511, 300], |i| 0.2 - (i % 13) as f32 * 0.03),
+        ];
+        let mut a = store_with(&values);
+        set_grads(&mut a, 3);
+        let want: f64 = a
+            .iter()
+            .flat_map(|(_, p)| p.grad.as_ref().unwrap().data().to_vec())
+            .map(|x| (x as f64) * (x as f64))
+            .sum::<f64>()
+            .sqrt();
+        let norm = grad_norm(&a);
+        assert!(
+            ((norm as f64) - want).abs() < 1e-6 * want,
+            "{norm} vs {want}"
+        );
+        // Clipping in place then stepping == stepping with the factor, bit for bit.
+        let mut b = a.clone();
+        let (mut oa, mut ob) = (AdamW::new(1e-2), AdamW::new(1e-2));
+        for max_norm in [1.0, f32::INFINITY] {
+            let mut c = a.clone();
+            let n = clip_grad_norm(&mut c, max_norm);
+            assert_eq!(n, grad_norm(&b));
+            oa.step(&mut c);
+            ob.step_with_grad_scale(&mut b, clip_coefficient(n, max_norm));
+            for ((_, pc), (_, pb)) in c.iter().zip(b.iter()) {
+                assert_eq!(pc.value.data(), pb.value.data(), "max_norm {max_norm}");
+            }
+            a = c;
+            b = a.clone();
+            set_grads(&mut a, 4);
+            set_grads(&mut b, 4);
+        }
+        assert!(clip_coefficient(norm, 1.0) < 1.0 && clip_coefficient(0.5, 1.0) == 1.0);
     }
 
     #[test]

@@ -6,6 +6,29 @@ use crosta_core::Tensor;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
+/// Work (elements) from which gradient sums and optimizer updates run on several threads.
+pub(crate) const PAR_MIN_ELEMENTS: usize = 1 << 16;
+
+/// Panics (a model bug) unless `g` has `p`'s shape.
+fn check_grad_shape(p: &Param, g: &Tensor) {
+    assert_eq!(
+        p.value.shape(),
+        g.shape(),
+        "gradient for '{}' has shape {:?}, parameter is {:?}",
+        p.name,
+        g.shape(),
+        p.value.shape()
+    );
+}
+
+/// `acc += g`, element-wise.
+fn add_into(acc: &mut Tensor, g: &Tensor) {
+    acc.data_mut()
+        .iter_mut()
+        .zip(g.data())
+        .for_each(|(a, b)| *a += b);
+}
+
 /// Index of a parameter in its [`ParamStore`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct ParamId(pub usize);
@@ -119,21 +142,49 @@ impl ParamStore {
     /// Adds `g` into parameter `id`'s accumulator.
     pub fn accumulate_one(&mut self, id: ParamId, g: &Tensor) {
         let p = &mut self.params[id.0];
-        assert_eq!(
-            p.value.shape(),
-            g.shape(),
-            "gradient for '{}' has shape {:?}, parameter is {:?}",
-            p.name,
-            g.shape(),
-            p.value.shape()
-        );
+        check_grad_shape(p, g);
         match &mut p.grad {
-            Some(acc) => acc
-                .data_mut()
-                .iter_mut()
-                .zip(g.data())
-                .for_each(|(a, b)| *a += b),
+            Some(acc) => add_into(acc, g),
             None => p.grad = Some(g.clone()),
+        }
+    }
+
+    /// Adds the parameter gradients of several backward passes (data-parallel chunks) into
+    /// the accumulators. The gradients are taken by value, so the first one of each parameter
+    /// becomes its accumulator without a copy. Per parameter the additions run in list order
+    /// (pass by pass, leaf by leaf), exactly as repeated [`ParamStore::accumulate`] calls, so
+    /// the sums do not depend on how parameters are spread over the rayon pool.
+    pub fn accumulate_passes(&mut self, passes: Vec<Gradients>) {
+        let mut per_param: Vec<Vec<Tensor>> = self.params.iter().map(|_| Vec::new()).collect();
+        for pass in passes {
+            for (id, g) in pass.into_param_grads() {
+                check_grad_shape(&self.params[id.0], &g);
+                per_param[id.0].push(g);
+            }
+        }
+        let mut work: Vec<(&mut Param, Vec<Tensor>)> = self
+            .params
+            .iter_mut()
+            .zip(per_param)
+            .filter(|(_, g)| !g.is_empty())
+            .collect();
+        let sum = |(p, grads): &mut (&mut Param, Vec<Tensor>)| {
+            let mut grads = std::mem::take(grads).into_iter();
+            let mut acc = match p.grad.take() {
+                Some(acc) => acc,
+                None => grads.next().expect("work items hold at least one gradient"),
+            };
+            for g in grads {
+                add_into(&mut acc, &g);
+            }
+            p.grad = Some(acc);
+        };
+        let elements: usize = work.iter().map(|(p, g)| p.value.numel() * g.len()).sum();
+        if elements >= PAR_MIN_ELEMENTS && !crosta_core::threads::in_worker() {
+            use rayon::prelude::*;
+            work.par_iter_mut().for_each(sum);
+        } else {
+            work.iter_mut().for_each(sum);
         }
     }
 
@@ -141,6 +192,63 @@ impl ParamStore {
     pub fn zero_grad(&mut self) {
         for p in &mut self.params {
             p.grad = None;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Backward passes that each give parameter 0 two leaves and parameter 1 one.
+    fn passes(store: &ParamStore, n: usize) -> Vec<Gradients> {
+        (0..n)
+            .map(|k| {
+                let g = Graph::new();
+                let a = store.leaf(&g, ParamId(0));
+                let a2 = store.leaf(&g, ParamId(0));
+                let b = store.leaf(&g, ParamId(1));
+                let s = g.add(
+                    g.sum_all(g.mul(a, a2)),
+                    g.sum_all(g.scale(b, 0.5 + k as f32)),
+                );
+                let s = g.add(s, g.sum_all(g.mul(a, a)));
+                g.backward(s)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn accumulate_passes_equals_repeated_accumulate_bit_for_bit() {
+        // 2^17 + 3 elements: above the parallel threshold, with a ragged length.
+        let mut store = ParamStore::new();
+        store.add(
+            "a",
+            Tensor::from_fn(&[(1 << 17) + 3], |i| ((i % 89) as f32).sin()),
+        );
+        store.add("b", Tensor::from_fn(&[5, 3], |i| i as f32 * 0.25));
+        store.add("unused", Tensor::from_fn(&[4], |i| i as f32));
+        for preexisting in [false, true] {
+            let mut want = store.clone();
+            let mut got = store.clone();
+            if preexisting {
+                let g = Tensor::from_fn(&[5, 3], |i| 1.0 / (i as f32 + 1.0));
+                want.accumulate_one(ParamId(1), &g);
+                got.accumulate_one(ParamId(1), &g);
+            }
+            for p in passes(&store, 3) {
+                want.accumulate(&p);
+            }
+            got.accumulate_passes(passes(&store, 3));
+            for ((_, w), (_, g)) in want.iter().zip(got.iter()) {
+                assert_eq!(
+                    w.grad.as_ref().map(|t| t.data().to_vec()),
+                    g.grad.as_ref().map(|t| t.data().to_vec()),
+                    "{}",
+                    w.name
+                );
+            }
+            assert!(got.get(ParamId(2)).grad.is_none());
         }
     }
 }

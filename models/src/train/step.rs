@@ -9,7 +9,7 @@
 use super::batch::TrainBatch;
 use crate::error::{ModelError, Result};
 use crate::policy::Policy;
-use crosta_autograd::{clip_grad_norm, AdamW, Gradients, Graph, Optimizer};
+use crosta_autograd::{clip_coefficient, grad_norm, AdamW, Gradients, Graph, Optimizer};
 use crosta_core::rng::{normal_tensor, Rng};
 use crosta_core::{EnvSpec, TensorU8};
 use rayon::prelude::*;
@@ -73,12 +73,13 @@ pub fn compute_gradients(
             .collect()
     };
     let mut loss = 0.0f64;
-    let store = policy.params_mut();
+    let mut passes = Vec::with_capacity(results.len());
     for r in results {
         let (l, grads) = r?;
         loss += l as f64;
-        store.accumulate(&grads);
+        passes.push(grads);
     }
+    policy.params_mut().accumulate_passes(passes);
     Ok((loss as f32, total))
 }
 
@@ -97,11 +98,7 @@ pub fn train_step(
     let (loss, rows) = compute_gradients(policy, batch, threads)?;
     let store = policy.params_mut();
     let max_norm = if clip > 0.0 { clip } else { f32::INFINITY };
-    let grad_norm = if rows == 0 {
-        0.0
-    } else {
-        clip_grad_norm(store, max_norm)
-    };
+    let grad_norm = if rows == 0 { 0.0 } else { grad_norm(store) };
     if !loss.is_finite() || !grad_norm.is_finite() {
         store.zero_grad();
         return Err(ModelError::Training {
@@ -113,7 +110,8 @@ pub fn train_step(
     }
     if rows > 0 {
         opt.set_lr(lr);
-        opt.step(store);
+        // Clipping (torch's clip_grad_norm_ factor) is applied inside the update.
+        opt.step_with_grad_scale(store, clip_coefficient(grad_norm, max_norm));
     }
     store.zero_grad();
     Ok(StepStats {
