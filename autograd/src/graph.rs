@@ -214,10 +214,14 @@ impl Graph {
                 Some(g)
             };
         }
+        // Parameter leaves' gradients move to `param_grads` (no copy: they are the size of
+        // the model); `Gradients::get` still finds them by leaf.
         let mut param_grads = Vec::new();
         for (i, node) in nodes.iter().enumerate() {
-            if let (Some(id), Some(g)) = (node.param, grads[i].as_ref()) {
-                param_grads.push((id, g.clone()));
+            if let Some(id) = node.param {
+                if let Some(g) = grads[i].take() {
+                    param_grads.push((id, i, g));
+                }
             }
         }
         Gradients {
@@ -240,24 +244,34 @@ fn accumulate(slot: &mut Option<Tensor>, g: Tensor) {
 
 /// The result of a backward pass: gradients of leaves and of parameters.
 pub struct Gradients {
+    /// Gradients of the non-parameter leaves, by node.
     by_node: Vec<Option<Tensor>>,
-    param_grads: Vec<(ParamId, Tensor)>,
+    /// Gradients of the parameter leaves: parameter, leaf node, gradient.
+    param_grads: Vec<(ParamId, usize, Tensor)>,
 }
 
 impl Gradients {
     /// The gradient of leaf `v` (None when no gradient reached it).
     pub fn get(&self, v: Var) -> Option<&Tensor> {
-        self.by_node.get(v.0).and_then(|g| g.as_ref())
+        self.by_node.get(v.0).and_then(|g| g.as_ref()).or_else(|| {
+            self.param_grads
+                .iter()
+                .find(|(_, node, _)| *node == v.0)
+                .map(|(_, _, g)| g)
+        })
     }
 
     /// Gradients of the parameter leaves, one entry per leaf (a parameter used through several
     /// leaves appears several times; [`crate::ParamStore::accumulate`] sums them).
     pub fn param_grads(&self) -> Vec<(ParamId, &Tensor)> {
-        self.param_grads.iter().map(|(id, g)| (*id, g)).collect()
+        self.param_grads.iter().map(|(id, _, g)| (*id, g)).collect()
     }
 
     /// [`Gradients::param_grads`], owned (the rest of the pass is dropped).
     pub fn into_param_grads(self) -> Vec<(ParamId, Tensor)> {
         self.param_grads
+            .into_iter()
+            .map(|(id, _, g)| (id, g))
+            .collect()
     }
 }

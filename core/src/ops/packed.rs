@@ -207,9 +207,18 @@ unsafe fn pack_a_transposed(dst: *mut f32, a: *const f32, lda: usize, mc: usize,
     while i < mc {
         let r = rb.min(mc - i);
         let blk = dst.add(i * kc);
-        for p in 0..kc {
-            std::ptr::copy_nonoverlapping(a.add(p * lda + i), blk.add(p * r), r);
+        // A constant run length, so each copy is a few moves rather than a `memcpy` call.
+        macro_rules! runs {
+            ($($n:literal)*) => {
+                match r {
+                    $($n => for p in 0..kc {
+                        std::ptr::copy_nonoverlapping(a.add(p * lda + i), blk.add(p * $n), $n);
+                    },)*
+                    _ => unreachable!("row blocks have 1..=12 rows"),
+                }
+            };
         }
+        runs!(1 2 3 4 5 6 7 8 9 10 11 12);
         i += r;
     }
 }
