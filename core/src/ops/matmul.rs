@@ -443,6 +443,9 @@ mod tests {
             (256, 512, 2048),
             (512, 512, 512),
             (16 * 24, 512, 1536),
+            // Paper-config training shapes per chunk (2048 state-token rows, 512 decoder rows).
+            (2048, 512, 512),
+            (512, 2048, 512),
             // Small-config training shapes (512 tokens per chunk, width 128, FFN 512).
             (512, 128, 128),
             (512, 128, 512),
