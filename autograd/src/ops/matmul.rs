@@ -2,7 +2,7 @@
 //! and `linear` (x · Wᵀ + b, PyTorch weight layout).
 
 use crate::graph::{BackwardOp, Graph, Var};
-use crosta_core::ops::matmul::{gemm_slices, linear, matmul};
+use crosta_core::ops::matmul::{gemm_new, linear, matmul};
 use crosta_core::Tensor;
 
 struct MatmulBackward {
@@ -90,34 +90,12 @@ impl BackwardOp for LinearBackward {
         let rows = x.numel() / in_f.max(1);
         // Straight on the flat buffers: dX = dY·W `[rows,in]`, dW = dYᵀ·X `[out,in]`.
         let dx = needs[0].then(|| {
-            let mut dx = Tensor::zeros(x.shape());
-            gemm_slices(
-                dx.data_mut(),
-                dy.data(),
-                w.data(),
-                rows,
-                out_f,
-                in_f,
-                false,
-                false,
-                false,
-            );
-            dx
+            let dx = gemm_new(dy.data(), w.data(), rows, out_f, in_f, false, false);
+            Tensor::from_vec(dx, x.shape())
         });
         let dw = needs[1].then(|| {
-            let mut dw = Tensor::zeros(&[out_f, in_f]);
-            gemm_slices(
-                dw.data_mut(),
-                dy.data(),
-                x.data(),
-                out_f,
-                rows,
-                in_f,
-                true,
-                false,
-                false,
-            );
-            dw
+            let dw = gemm_new(dy.data(), x.data(), out_f, rows, in_f, true, false);
+            Tensor::from_vec(dw, &[out_f, in_f])
         });
         let mut res = vec![dx, dw];
         if self.has_bias {

@@ -120,14 +120,98 @@ pub fn gemm_slices_with(
         "gemm: rhs has {} elements, expected {k}×{n}",
         b.len()
     );
+    // SAFETY: dst holds m·n initialized floats.
+    unsafe { gemm_raw(backend, dst.as_mut_ptr(), a, b, m, k, n, ta, tb, accumulate) }
+}
+
+/// A new row-major `m×n` buffer holding `op(a) · op(b)`, written by the product without a
+/// zero fill first (the zeroing is a pass over the output that the product then overwrites).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_new(
+    a: &[f32],
+    b: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    ta: bool,
+    tb: bool,
+) -> Vec<f32> {
+    assert_eq!(
+        a.len(),
+        m * k,
+        "gemm: lhs has {} elements, expected {m}×{k}",
+        a.len()
+    );
+    assert_eq!(
+        b.len(),
+        k * n,
+        "gemm: rhs has {} elements, expected {k}×{n}",
+        b.len()
+    );
+    let mut out = Vec::with_capacity(m * n);
+    // SAFETY: without accumulation every backend writes each of the m·n elements before
+    // reading it (`gemm_raw`), so all of them are initialized before the length is set.
+    unsafe {
+        gemm_raw(
+            Backend::Auto,
+            out.as_mut_ptr(),
+            a,
+            b,
+            m,
+            k,
+            n,
+            ta,
+            tb,
+            false,
+        );
+        out.set_len(m * n);
+    }
+    out
+}
+
+/// The product of [`gemm_slices_with`] into `m·n` floats at `dst`. Without `accumulate`,
+/// `dst` may be uninitialized: faer (`Accum::Replace`) and the packed kernels then only
+/// write it, and the other backends zero it first.
+///
+/// # Safety
+/// `dst` is valid for writes of `m·n` floats, and initialized when `accumulate`; `a` and `b`
+/// hold `m·k` and `k·n` floats.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_raw(
+    backend: Backend,
+    dst: *mut f32,
+    a: &[f32],
+    b: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    ta: bool,
+    tb: bool,
+    accumulate: bool,
+) {
     if m == 0 || n == 0 {
         return;
+    }
+    if k == 0
+        || matches!(
+            backend.resolve(m, k, n, ta, tb),
+            Backend::Kernel | Backend::Gemm
+        )
+    {
+        // Empty depth gives zeros; these two backends get an initialized output.
+        if !accumulate {
+            std::ptr::write_bytes(dst, 0, m * n);
+        }
+        if k == 0 {
+            return;
+        }
     }
     let flops = 2 * m * k * n;
     match backend.resolve(m, k, n, ta, tb) {
         Backend::Kernel => {
             let isa = detected_isa();
             let parallel = !in_worker() && num_threads() > 1;
+            let dst = std::slice::from_raw_parts_mut(dst, m * n);
             skinny_gemm(isa, dst, a, b, m, k, n, tb, accumulate, parallel);
         }
         Backend::Packed => {
@@ -149,7 +233,7 @@ pub fn gemm_slices_with(
                     m,
                     n,
                     k,
-                    dst.as_mut_ptr(),
+                    dst,
                     1,
                     n as isize,
                     accumulate,
@@ -179,7 +263,8 @@ pub fn gemm_slices_with(
             } else {
                 MatRef::from_row_major_slice(b, k, n)
             };
-            let dst_mat = MatMut::from_row_major_slice_mut(dst, m, n);
+            // SAFETY: dst spans m×n row-major floats (the caller's contract).
+            let dst_mat = MatMut::from_raw_parts_mut(dst, m, n, n as isize, 1);
             let acc = if accumulate {
                 Accum::Add
             } else {
@@ -235,42 +320,56 @@ pub fn matmul(a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Tensor {
     let batch: usize = batch_a.iter().product();
     let mut out_shape = batch_a.to_vec();
     out_shape.extend_from_slice(&[m, n]);
-    let mut out = Tensor::zeros(&out_shape);
     if b_shared && !ta {
         // One big product: fold the batch into the rows.
-        gemm_slices(
-            out.data_mut(),
-            a.data(),
-            b.data(),
-            batch * m,
-            k,
-            n,
-            false,
-            tb,
-            false,
-        );
-        return out;
+        let out = gemm_new(a.data(), b.data(), batch * m, k, n, false, tb);
+        return Tensor::from_vec(out, &out_shape);
     }
     let (sa, sb, so) = (m * k, if b_shared { 0 } else { k * n }, m * n);
+    let mut out: Vec<f32> = Vec::with_capacity(batch * so);
     for i in 0..batch {
         let bs = if b_shared {
             b.data()
         } else {
             &b.data()[i * sb..(i + 1) * sb]
         };
-        gemm_slices(
-            &mut out.data_mut()[i * so..(i + 1) * so],
-            &a.data()[i * sa..(i + 1) * sa],
-            bs,
-            m,
-            k,
-            n,
-            ta,
-            tb,
-            false,
-        );
+        // SAFETY: batch i writes (without accumulating) its own so-float range of the
+        // capacity, so all batch·so floats are written before the length is set.
+        unsafe {
+            let dst = out.as_mut_ptr().add(i * so);
+            gemm_raw(
+                Backend::Auto,
+                dst,
+                &a.data()[i * sa..(i + 1) * sa],
+                bs,
+                m,
+                k,
+                n,
+                ta,
+                tb,
+                false,
+            );
+        }
     }
-    out
+    // SAFETY: see the loop.
+    unsafe { out.set_len(batch * so) };
+    Tensor::from_vec(out, &out_shape)
+}
+
+/// `rows` copies of `row`, back to back. The filled prefix doubles with each copy, so a
+/// narrow row (128 floats in the small config) costs a few long copies rather than one
+/// `memcpy` call per row.
+fn repeat_rows(row: &[f32], rows: usize) -> Vec<f32> {
+    let total = row.len() * rows;
+    let mut data = Vec::with_capacity(total);
+    if rows > 0 {
+        data.extend_from_slice(row);
+    }
+    while data.len() < total {
+        let take = data.len().min(total - data.len());
+        data.extend_from_within(..take);
+    }
+    data
 }
 
 /// `x · Wᵀ + b` for `x` `[..., in]`, `w` `[out, in]` (PyTorch layout), `b` `[out]`.
@@ -293,22 +392,21 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Tensor {
     *shape.last_mut().unwrap() = out_f;
     // With a bias, start from the bias rows and accumulate the product onto them: one pass
     // over the output instead of a zero fill, the product and a bias pass.
-    let mut out = match bias {
-        Some(b) => {
-            assert_eq!(
-                b.shape(),
-                &[out_f],
-                "linear: bias {:?} should be [{out_f}]",
-                b.shape()
-            );
-            let mut data = Vec::with_capacity(rows * out_f);
-            for _ in 0..rows {
-                data.extend_from_slice(b.data());
-            }
-            Tensor::from_vec(data, &shape)
-        }
-        None => Tensor::zeros(&shape),
+    let Some(b) = bias else {
+        return Tensor::from_vec(
+            gemm_new(x.data(), w.data(), rows, in_f, out_f, false, true),
+            &shape,
+        );
     };
+    assert_eq!(
+        b.shape(),
+        &[out_f],
+        "linear: bias {:?} should be [{out_f}]",
+        b.shape()
+    );
+    // Start from the bias rows and accumulate the product onto them: one pass over the
+    // output instead of the product and then a bias pass.
+    let mut out = Tensor::from_vec(repeat_rows(b.data(), rows), &shape);
     gemm_slices(
         out.data_mut(),
         x.data(),
@@ -318,7 +416,7 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Tensor {
         out_f,
         false,
         true,
-        bias.is_some(),
+        true,
     );
     out
 }
@@ -403,6 +501,44 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn gemm_new_matches_naive_over_stale_memory() {
+        // Every Auto route (dot kernel, packed with a transposed lhs, faer) and an empty depth.
+        for (t, &(m, k, n)) in [
+            (5, 17, 9),
+            (40, 0, 7),
+            (64, 96, 300),
+            (300, 530, 70),
+            (700, 64, 128),
+        ]
+        .iter()
+        .enumerate()
+        {
+            for &(ta, tb) in &[(false, false), (false, true), (true, false), (true, true)] {
+                let a = rand(&(if ta { [k, m] } else { [m, k] }), t as u64);
+                let b = rand(&(if tb { [n, k] } else { [k, n] }), 7 + t as u64);
+                // A freed NaN buffer of the output's size: the allocator tends to hand it
+                // back, so an element the product skipped would show.
+                drop(std::hint::black_box(vec![f32::NAN; m * n]));
+                let got = Tensor::from_vec(gemm_new(a.data(), b.data(), m, k, n, ta, tb), &[m, n]);
+                let want = matmul_naive(&a, &b, ta, tb);
+                let tol = 1e-4 * (k as f32).sqrt().max(1.0);
+                assert!(got.max_abs_diff(&want) < tol, "{m}x{k}x{n} ta={ta} tb={tb}");
+            }
+        }
+    }
+
+    #[test]
+    fn repeat_rows_tiles_the_row() {
+        for rows in [0, 1, 2, 3, 7, 64, 100] {
+            let row = [1.0, 2.0, 3.0];
+            let got = repeat_rows(&row, rows);
+            let want: Vec<f32> = (0..rows).flat_map(|_| row).collect();
+            assert_eq!(got, want, "{rows} rows");
+        }
+        assert!(repeat_rows(&[], 5).is_empty());
     }
 
     #[test]

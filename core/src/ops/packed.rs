@@ -568,8 +568,13 @@ fn pack_into(dst: &mut [f32], b: &[f32], k: usize, n: usize, tb: bool) {
 /// over threads, each thread packs the panels of its own column range, so the copies run in
 /// parallel too and nothing is shared but the (read-only) operands.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn pack_and_gemm(
-    dst: &mut [f32],
+///
+/// # Safety
+/// `dst` is valid for writes of `m·n` floats (and for reads, initialized, when `accumulate`);
+/// without `accumulate` every element is written before any is read, so it may be
+/// uninitialized.
+pub(crate) unsafe fn pack_and_gemm(
+    dst: *mut f32,
     a: &[f32],
     b: &[f32],
     m: usize,
@@ -583,8 +588,14 @@ pub(crate) fn pack_and_gemm(
     thread_local! {
         static BUF: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
-    assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
-    if empty_product(dst, m, n, k, accumulate) {
+    assert!(a.len() >= m * k && b.len() >= k * n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            std::ptr::write_bytes(dst, 0, m * n);
+        }
         return;
     }
     let isa = detected_isa();
@@ -600,11 +611,7 @@ pub(crate) fn pack_and_gemm(
             buf.resize(len, 0.0);
         }
         let chunks = split_count(2 * m * k * n, units, parallel);
-        let (xp, bp, cp) = (
-            SendPtr(a.as_ptr()),
-            SendPtr(buf.as_mut_ptr()),
-            SendPtr(dst.as_mut_ptr()),
-        );
+        let (xp, bp, cp) = (SendPtr(a.as_ptr()), SendPtr(buf.as_mut_ptr()), SendPtr(dst));
         for_chunks(units, chunks, |lo, hi| {
             let (xp, bp, cp) = (xp, bp, cp);
             // SAFETY: chunks own disjoint panel ranges of the buffer and column ranges of dst.
