@@ -1,13 +1,22 @@
 //! Tight loops over contiguous row-major slices for the tiny per-head matrices of attention
 //! (M = 8, N = 16, d = 64): dot products with chunked accumulators, axpy-style products, softmax.
 
-/// Dot product of two equal-length slices, 16 independent accumulators (vectorizes).
+/// Dot product of two equal-length slices: explicit AVX-512 where the CPU has it, else 16
+/// independent accumulators. (LLVM kept those 16 accumulators as 2-lane pieces with 64-bit
+/// loads even inside AVX-512 code: the STA backward's lag-term dots ran at a fraction of
+/// the vector width.)
 #[inline(always)]
 pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     debug_assert_eq!(a.len(), b.len());
+    let n = a.len().min(b.len());
+    #[cfg(target_arch = "x86_64")]
+    if n >= 16 && has_avx512() {
+        // SAFETY: AVX-512F detected; both slices hold at least n floats.
+        return unsafe { dot_avx512(a.as_ptr(), b.as_ptr(), n) };
+    }
     let mut acc = [0.0f32; 16];
-    let ca = a.chunks_exact(16);
-    let cb = b.chunks_exact(16);
+    let ca = a[..n].chunks_exact(16);
+    let cb = b[..n].chunks_exact(16);
     let (ra, rb) = (ca.remainder(), cb.remainder());
     for (x, y) in ca.zip(cb) {
         for i in 0..16 {
@@ -23,6 +32,38 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
         s[i] = (acc[i] + acc[i + 4]) + (acc[i + 8] + acc[i + 12]);
     }
     (s[0] + s[1]) + (s[2] + s[3]) + tail
+}
+
+/// `Σ a[i]·b[i]` for i < n: two 16-lane FMA accumulators, a masked tail, one reduction.
+///
+/// # Safety
+/// AVX-512F is available; `a` and `b` are valid for reads of `n` floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn dot_avx512(a: *const f32, b: *const f32, n: usize) -> f32 {
+    use std::arch::x86_64::*;
+    let (mut acc0, mut acc1) = (_mm512_setzero_ps(), _mm512_setzero_ps());
+    let mut i = 0;
+    while i + 32 <= n {
+        acc0 = _mm512_fmadd_ps(_mm512_loadu_ps(a.add(i)), _mm512_loadu_ps(b.add(i)), acc0);
+        acc1 = _mm512_fmadd_ps(
+            _mm512_loadu_ps(a.add(i + 16)),
+            _mm512_loadu_ps(b.add(i + 16)),
+            acc1,
+        );
+        i += 32;
+    }
+    if i + 16 <= n {
+        acc0 = _mm512_fmadd_ps(_mm512_loadu_ps(a.add(i)), _mm512_loadu_ps(b.add(i)), acc0);
+        i += 16;
+    }
+    if i < n {
+        let m: __mmask16 = ((1u32 << (n - i)) - 1) as __mmask16;
+        let x = _mm512_maskz_loadu_ps(m, a.add(i));
+        let y = _mm512_maskz_loadu_ps(m, b.add(i));
+        acc1 = _mm512_fmadd_ps(x, y, acc1);
+    }
+    _mm512_reduce_add_ps(_mm512_add_ps(acc0, acc1))
 }
 
 /// `y += a · x`.
@@ -216,6 +257,20 @@ mod tests {
                 ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
             })
             .collect()
+    }
+
+    #[test]
+    fn dot_matches_f64_at_every_tail_length() {
+        // Below 16 (portable loop), one and two vectors, masked tails, long rows.
+        for n in (0..70).chain([128, 959, 960, 1000]) {
+            let (a, b) = (data(n, 11), data(n, 12));
+            let want: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
+            let got = dot(&a, &b) as f64;
+            assert!(
+                (got - want).abs() < 1e-5 * (1.0 + n as f64).sqrt(),
+                "n {n}: {got} vs {want}"
+            );
+        }
     }
 
     #[test]
