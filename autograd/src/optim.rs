@@ -237,25 +237,23 @@ impl AdamW {
                 exp_avg_sq,
                 ..
             } = &mut **st;
-            for (((x, &g0), m), v) in value
-                .data_mut()
-                .iter_mut()
-                .zip(grad.data())
-                .zip(exp_avg.data_mut().iter_mut())
-                .zip(exp_avg_sq.data_mut().iter_mut())
-            {
-                // Clipping's factor, applied here instead of in a pass of its own (`g0·1` is
-                // `g0`, so an unscaled step is unchanged).
-                let g = g0 * grad_scale;
-                if apply_decay {
-                    *x *= decay;
-                }
-                // torch lerp (weight < 0.5): m + w·(g − m)
-                *m += one_m_b1 * (g - *m);
-                *v = *v * b2f + one_m_b2 * (g * g);
-                let denom = v.sqrt() / bc2_sqrt + eps;
-                *x += neg_step_size * (*m / denom);
-            }
+            let coefs = AdamCoefs {
+                grad_scale,
+                decay: if apply_decay { decay } else { 1.0 },
+                one_m_b1,
+                b2: b2f,
+                one_m_b2,
+                bc2_sqrt,
+                eps,
+                neg_step_size,
+            };
+            adamw_elements(
+                value.data_mut(),
+                grad.data(),
+                exp_avg.data_mut(),
+                exp_avg_sq.data_mut(),
+                coefs,
+            );
         };
         let elements: usize = work.iter().map(|(v, _, _)| v.numel()).sum();
         if elements >= PAR_MIN_ELEMENTS && !crosta_core::threads::in_worker() {
@@ -520,6 +518,39 @@ impl Optimizer for Sgd {
         self.momentum = mom;
         self.weight_decay = wd;
         Ok(())
+    }
+}
+
+/// The per-step scalars of one parameter's AdamW update.
+#[derive(Clone, Copy)]
+struct AdamCoefs {
+    grad_scale: f32,
+    /// `1 − lr·weight_decay` (1 without decay: `x·1` is `x`).
+    decay: f32,
+    one_m_b1: f32,
+    b2: f32,
+    one_m_b2: f32,
+    bc2_sqrt: f32,
+    eps: f32,
+    neg_step_size: f32,
+}
+
+/// AdamW's element-wise update over one parameter. The scalars come by value: captured by
+/// reference in a closure, LLVM could not rule out that they alias the slices, reloaded
+/// them every element and left the loop scalar.
+fn adamw_elements(x: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamCoefs) {
+    let n = x.len();
+    let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
+    for i in 0..n {
+        // Clipping's factor, applied here instead of in a pass of its own (`g·1` is `g`, so
+        // an unscaled step is unchanged).
+        let gi = g[i] * c.grad_scale;
+        x[i] *= c.decay;
+        // torch lerp (weight < 0.5): m + w·(g − m)
+        m[i] += c.one_m_b1 * (gi - m[i]);
+        v[i] = v[i] * c.b2 + c.one_m_b2 * (gi * gi);
+        let denom = v[i].sqrt() / c.bc2_sqrt + c.eps;
+        x[i] += c.neg_step_size * (m[i] / denom);
     }
 }
 
