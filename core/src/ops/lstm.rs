@@ -3,11 +3,75 @@
 //!
 //! c = σ(f)⊙c_prev + σ(i)⊙tanh(g),  h = σ(o)⊙tanh(c).
 
+use crate::attention::kernels::multiversion;
+use crate::ops::fastmath::exp_f32;
 use crate::Tensor;
 
-#[inline]
+/// σ(x) through the branch-free [`exp_f32`] (std's `exp`/`tanh` are a libm call per element:
+/// they dominated LSTM training). `exp_f32` clamps its input, so both tails saturate cleanly.
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    1.0 / (1.0 + exp_f32(-x))
+}
+
+/// tanh(x) = 2σ(2x) − 1 (absolute error ≲ 3e-7).
+#[inline(always)]
+fn tanh(x: f32) -> f32 {
+    2.0 * sigmoid(2.0 * x) - 1.0
+}
+
+multiversion! {
+/// Forward of one row (see [`lstm_cell`]).
+fn cell_row(gr: &[f32], cp: &[f32], hr: &mut [f32], cr: &mut [f32]) {
+    let hd = cp.len();
+    let (gi, rest) = gr.split_at(hd);
+    let (gf, rest) = rest.split_at(hd);
+    let (gg, go) = rest.split_at(hd);
+    let (hr, cr) = (&mut hr[..hd], &mut cr[..hd]);
+    for j in 0..hd {
+        let (i, f) = (sigmoid(gi[j]), sigmoid(gf[j]));
+        let (g, o) = (tanh(gg[j]), sigmoid(go[j]));
+        let c = f * cp[j] + i * g;
+        cr[j] = c;
+        hr[j] = o * tanh(c);
+    }
+}
+}
+
+multiversion! {
+/// Backward of one row (see [`lstm_cell_backward`]); `dh`, `dc` empty mean zero.
+#[allow(clippy::too_many_arguments)]
+fn cell_row_backward(
+    gr: &[f32],
+    cp: &[f32],
+    cr: &[f32],
+    dh: &[f32],
+    dc: &[f32],
+    dgr: &mut [f32],
+    dcpr: &mut [f32],
+) {
+    let hd = cp.len();
+    let (gi, rest) = gr.split_at(hd);
+    let (gf, rest) = rest.split_at(hd);
+    let (gg, go) = rest.split_at(hd);
+    let (dgi, rest) = dgr.split_at_mut(hd);
+    let (dgf, rest) = rest.split_at_mut(hd);
+    let (dgg, dgo) = rest.split_at_mut(hd);
+    let (cr, dcpr) = (&cr[..hd], &mut dcpr[..hd]);
+    for j in 0..hd {
+        let (i, f) = (sigmoid(gi[j]), sigmoid(gf[j]));
+        let (g, o) = (tanh(gg[j]), sigmoid(go[j]));
+        let tc = tanh(cr[j]);
+        let dhj = if dh.is_empty() { 0.0 } else { dh[j] };
+        let dcj = if dc.is_empty() { 0.0 } else { dc[j] };
+        let dct = dcj + dhj * o * (1.0 - tc * tc);
+        dgi[j] = dct * g * i * (1.0 - i);
+        dgf[j] = dct * cp[j] * f * (1.0 - f);
+        dgg[j] = dct * i * (1.0 - g * g);
+        dgo[j] = dhj * tc * o * (1.0 - o);
+        dcpr[j] = dct * f;
+    }
+}
 }
 
 /// Validates `gates` `[B, 4H]` against `c_prev` `[B, H]`; returns (B, H).
@@ -31,16 +95,12 @@ pub fn lstm_cell(gates: &Tensor, c_prev: &Tensor) -> (Tensor, Tensor) {
     let mut h = Tensor::zeros(&[b, hd]);
     let mut c = Tensor::zeros(&[b, hd]);
     for r in 0..b {
-        let gr = &gates.data()[r * 4 * hd..(r + 1) * 4 * hd];
-        let cp = &c_prev.data()[r * hd..(r + 1) * hd];
-        let hr = &mut h.data_mut()[r * hd..(r + 1) * hd];
-        let cr = &mut c.data_mut()[r * hd..(r + 1) * hd];
-        for j in 0..hd {
-            let (i, f) = (sigmoid(gr[j]), sigmoid(gr[hd + j]));
-            let (g, o) = (gr[2 * hd + j].tanh(), sigmoid(gr[3 * hd + j]));
-            cr[j] = f * cp[j] + i * g;
-            hr[j] = o * cr[j].tanh();
-        }
+        cell_row(
+            &gates.data()[r * 4 * hd..(r + 1) * 4 * hd],
+            &c_prev.data()[r * hd..(r + 1) * hd],
+            &mut h.data_mut()[r * hd..(r + 1) * hd],
+            &mut c.data_mut()[r * hd..(r + 1) * hd],
+        );
     }
     (h, c)
 }
@@ -74,26 +134,16 @@ pub fn lstm_cell_backward(
     let mut dg = Tensor::zeros(&[b, 4 * hd]);
     let mut dcp = Tensor::zeros(&[b, hd]);
     for r in 0..b {
-        let gr = &gates.data()[r * 4 * hd..(r + 1) * 4 * hd];
         let row = r * hd..(r + 1) * hd;
-        let cp = &c_prev.data()[row.clone()];
-        let cr = &c.data()[row.clone()];
-        let dgr = &mut dg.data_mut()[r * 4 * hd..(r + 1) * 4 * hd];
-        let mut dcpr = vec![0.0f32; hd];
-        for j in 0..hd {
-            let (i, f) = (sigmoid(gr[j]), sigmoid(gr[hd + j]));
-            let (g, o) = (gr[2 * hd + j].tanh(), sigmoid(gr[3 * hd + j]));
-            let tc = cr[j].tanh();
-            let dhj = dh.map_or(0.0, |t| t.data()[r * hd + j]);
-            let dcj = dc.map_or(0.0, |t| t.data()[r * hd + j]);
-            let dct = dcj + dhj * o * (1.0 - tc * tc);
-            dgr[j] = dct * g * i * (1.0 - i);
-            dgr[hd + j] = dct * cp[j] * f * (1.0 - f);
-            dgr[2 * hd + j] = dct * i * (1.0 - g * g);
-            dgr[3 * hd + j] = dhj * tc * o * (1.0 - o);
-            dcpr[j] = dct * f;
-        }
-        dcp.data_mut()[row].copy_from_slice(&dcpr);
+        cell_row_backward(
+            &gates.data()[r * 4 * hd..(r + 1) * 4 * hd],
+            &c_prev.data()[row.clone()],
+            &c.data()[row.clone()],
+            dh.map_or(&[][..], |t| &t.data()[row.clone()]),
+            dc.map_or(&[][..], |t| &t.data()[row.clone()]),
+            &mut dg.data_mut()[r * 4 * hd..(r + 1) * 4 * hd],
+            &mut dcp.data_mut()[row],
+        );
     }
     (dg, dcp)
 }
