@@ -199,7 +199,6 @@ impl AdamW {
     /// the separate pass over them. [`Optimizer::step`] is this with a scale of 1.
     pub fn step_with_grad_scale(&mut self, store: &mut ParamStore, grad_scale: f32) {
         self.steps += 1;
-
         if self.state.len() < store.len() {
             self.state.resize_with(store.len(), || None);
         }

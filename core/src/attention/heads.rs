@@ -13,13 +13,13 @@ pub fn to_heads(x: &Tensor, heads: usize) -> Tensor {
     );
     let (b, t, n, d) = (s[0], s[1], s[2], s[3]);
     let dh = d / heads;
-    let mut out = vec![0.0f32; x.numel()];
+    // Appended in output order, so the buffer needs no zero fill first.
+    let mut out = Vec::with_capacity(x.numel());
     let src = x.data();
     for bi in 0..b {
         for h in 0..heads {
-            let dst = &mut out[(bi * heads + h) * t * n * dh..][..t * n * dh];
-            for (row, chunk) in dst.chunks_exact_mut(dh).enumerate() {
-                chunk.copy_from_slice(&src[(bi * t * n + row) * d + h * dh..][..dh]);
+            for row in 0..t * n {
+                out.extend_from_slice(&src[(bi * t * n + row) * d + h * dh..][..dh]);
             }
         }
     }
@@ -32,13 +32,13 @@ pub fn from_heads(x: &Tensor) -> Tensor {
     assert!(s.len() == 5, "from_heads: expected [B,H,T,X,dh], got {s:?}");
     let (b, heads, t, n, dh) = (s[0], s[1], s[2], s[3], s[4]);
     let d = heads * dh;
-    let mut out = vec![0.0f32; x.numel()];
+    // Appended in output order, so the buffer needs no zero fill first.
+    let mut out = Vec::with_capacity(x.numel());
     let src = x.data();
     for bi in 0..b {
-        for h in 0..heads {
-            let blk = &src[(bi * heads + h) * t * n * dh..][..t * n * dh];
-            for (row, chunk) in blk.chunks_exact(dh).enumerate() {
-                out[(bi * t * n + row) * d + h * dh..][..dh].copy_from_slice(chunk);
+        for row in 0..t * n {
+            for h in 0..heads {
+                out.extend_from_slice(&src[((bi * heads + h) * t * n + row) * dh..][..dh]);
             }
         }
     }

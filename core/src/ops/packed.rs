@@ -564,15 +564,16 @@ fn pack_into(dst: &mut [f32], b: &[f32], k: usize, n: usize, tb: bool) {
 
 /// `dst (+)= op(a) · op(b)` by packing B into a reused thread-local buffer, then the blocked
 /// panel kernel (pays `k·n` copies per call; meant for many rows). A transposed `a` (`ta`,
-/// AVX-512 only) is read in place. When the product is split
-/// over threads, each thread packs the panels of its own column range, so the copies run in
-/// parallel too and nothing is shared but the (read-only) operands.
-#[allow(clippy::too_many_arguments)]
+/// AVX-512 only) is copied block by block into the kernel's order ([`pack_a_transposed`]).
+/// When the product is split over threads, each thread packs the panels of its own column
+/// range, so the copies run in parallel too and nothing is shared but the (read-only)
+/// operands.
 ///
 /// # Safety
 /// `dst` is valid for writes of `m·n` floats (and for reads, initialized, when `accumulate`);
 /// without `accumulate` every element is written before any is read, so it may be
 /// uninitialized.
+#[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn pack_and_gemm(
     dst: *mut f32,
     a: &[f32],
@@ -676,8 +677,8 @@ fn packed_matmul(
 /// panels of this chunk stream past. With `tx`, `x` is stored transposed (`k×rows`).
 ///
 /// # Safety
-/// `b` holds all `ceil(n/NR)` panels (at least `lo..hi`), `x` `rows×k`, `out` `rows×n`; `isa`
-/// is available, and is AVX-512 when `tx`.
+/// `b` holds all `ceil(n/NR)` panels (at least `lo..hi`), `x` `rows×k` (stored `k×rows` with
+/// `tx`), `out` `rows×n`; `isa` is available, and is AVX-512 when `tx`.
 #[allow(clippy::too_many_arguments)]
 unsafe fn blocked_chunk(
     isa: Isa,
