@@ -76,6 +76,12 @@ pub struct Args {
     /// Skip the PyTorch rows.
     #[arg(long)]
     pub no_torch: bool,
+    /// Repeat the whole measurement this many times (each round runs every crosta row next
+    /// to its torch row). Reported: per row the median over rounds, and per arch/config the
+    /// median and range of the rounds' own crosta/torch ratios (the machine's speed drifts
+    /// between rounds, a pair within one round shares its phase).
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
     /// Virtualenv with PyTorch (default: $CROSTA_VENV, then ~/.cache/crosta/maniskill-venv).
     #[arg(long)]
     pub venv: Option<PathBuf>,
@@ -290,13 +296,69 @@ fn fmt_mb(r: Option<&Row>) -> String {
         .map_or("-".into(), |m| format!("{m:.0}"))
 }
 
-fn print_table(rows: &[Row]) {
+/// The rounds' rows combined: per (arch, config, impl) the median over rounds of the median
+/// step time, and the largest peak RSS.
+fn combine_rounds(rounds: &[Vec<Row>]) -> Vec<Row> {
+    let mut out: Vec<Row> = Vec::new();
+    for r in rounds.iter().flatten() {
+        if out
+            .iter()
+            .any(|o| o.arch == r.arch && o.config == r.config && o.imp == r.imp)
+        {
+            continue;
+        }
+        let same: Vec<&Row> = rounds
+            .iter()
+            .flatten()
+            .filter(|o| o.arch == r.arch && o.config == r.config && o.imp == r.imp)
+            .collect();
+        let mut ms: Vec<f64> = same.iter().map(|o| o.median_ms).collect();
+        let rss = same
+            .iter()
+            .filter_map(|o| o.peak_rss_mb)
+            .fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x))));
+        out.push(Row {
+            median_ms: median(&mut ms),
+            peak_rss_mb: rss,
+            ..r.clone()
+        });
+    }
+    out
+}
+
+/// crosta / torch time of (arch, config) in each round that has both rows.
+fn round_ratios(rounds: &[Vec<Row>], arch: &str, config: &str) -> Vec<f64> {
+    rounds
+        .iter()
+        .filter_map(|rows| {
+            let find = |imp: &str| {
+                rows.iter()
+                    .find(|r| r.config == config && r.arch == arch && r.imp == imp)
+            };
+            match (find("crosta"), find("torch")) {
+                (Some(c), Some(t)) if t.median_ms > 0.0 => Some(c.median_ms / t.median_ms),
+                _ => None,
+            }
+        })
+        .collect()
+}
+
+fn print_table(rounds: &[Vec<Row>]) {
+    let rows = combine_rounds(rounds);
+    let several = rounds.len() > 1;
     println!(
-        "{:<7} {:<6} {:>12} {:>12} {:>8} {:>10} {:>10}",
-        "arch", "config", "crosta ms", "torch ms", "ratio", "crosta MB", "torch MB"
+        "{:<7} {:<6} {:>12} {:>12} {:>8} {:>10} {:>10}{}",
+        "arch",
+        "config",
+        "crosta ms",
+        "torch ms",
+        "ratio",
+        "crosta MB",
+        "torch MB",
+        if several { "  ratio range" } else { "" }
     );
     let mut keys: Vec<(String, String)> = Vec::new();
-    for r in rows {
+    for r in &rows {
         let k = (r.config.clone(), r.arch.clone());
         if !keys.contains(&k) {
             keys.push(k);
@@ -308,12 +370,23 @@ fn print_table(rows: &[Row]) {
                 .find(|r| r.config == config && r.arch == arch && r.imp == imp)
         };
         let (c, t) = (find("crosta"), find("torch"));
-        let ratio = match (c, t) {
-            (Some(c), Some(t)) if t.median_ms > 0.0 => format!("{:.2}", c.median_ms / t.median_ms),
-            _ => "-".into(),
+        let mut ratios = round_ratios(rounds, &arch, &config);
+        let range = match ratios
+            .iter()
+            .copied()
+            .fold(None, |m: Option<(f64, f64)>, x| {
+                Some(m.map_or((x, x), |(lo, hi)| (lo.min(x), hi.max(x))))
+            }) {
+            Some((lo, hi)) if several => format!("  {lo:.2}–{hi:.2}"),
+            _ => String::new(),
+        };
+        let ratio = if ratios.is_empty() {
+            "-".into()
+        } else {
+            format!("{:.2}", median(&mut ratios))
         };
         println!(
-            "{:<7} {:<6} {:>12} {:>12} {:>8} {:>10} {:>10}",
+            "{:<7} {:<6} {:>12} {:>12} {:>8} {:>10} {:>10}{range}",
             arch,
             config,
             fmt_ms(c),
@@ -323,7 +396,14 @@ fn print_table(rows: &[Row]) {
             fmt_mb(t)
         );
     }
-    println!("ratio = crosta / torch median step time (issue 5 floors for sta: paper ≤ 0.8, small ≤ 0.5)");
+    println!(
+        "ratio = crosta / torch median step time{} (issue 5 floors for sta: paper ≤ 0.8, small ≤ 0.5)",
+        if several {
+            ", median over rounds of each round's own ratio"
+        } else {
+            ""
+        }
+    );
 }
 
 /// Entry point of `crosta bench train`.
@@ -341,6 +421,9 @@ pub fn run(args: Args) -> Result<()> {
     }
     if args.threads == 0 {
         bail!("--threads must be ≥ 1");
+    }
+    if args.rounds == 0 {
+        bail!("--rounds must be ≥ 1");
     }
     if !(args.budget.is_finite() && args.budget >= 0.0) {
         bail!(
@@ -380,10 +463,20 @@ pub fn run(args: Args) -> Result<()> {
     };
     let dir = std::env::temp_dir().join(format!("crosta-bench-train-{}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let result = run_rows(&args, &archs, &exe, twin.as_ref(), &dir);
+    let mut rounds = Vec::new();
+    for round in 0..args.rounds {
+        if args.rounds > 1 {
+            eprintln!("round {} of {}", round + 1, args.rounds);
+        }
+        let result = run_rows(&args, &archs, &exe, twin.as_ref(), &dir);
+        if result.is_err() {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        rounds.push(result?);
+    }
     let _ = std::fs::remove_dir_all(&dir);
-    let rows = result?;
-    print_table(&rows);
+    print_table(&rounds);
+    let rows = combine_rounds(&rounds);
     match &twin {
         None => println!("(torch rows skipped: PyTorch unavailable or --no-torch)"),
         Some(_) => println!(
@@ -491,6 +584,43 @@ fn run_rows(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn row(arch: &str, imp: &str, ms: f64, rss: f64) -> Row {
+        Row {
+            arch: arch.into(),
+            config: "small".into(),
+            imp: imp.into(),
+            median_ms: ms,
+            peak_rss_mb: Some(rss),
+        }
+    }
+
+    #[test]
+    fn rounds_combine_to_medians_and_per_round_ratios() {
+        let rounds = vec![
+            vec![
+                row("sta", "crosta", 30.0, 70.0),
+                row("sta", "torch", 60.0, 700.0),
+            ],
+            vec![
+                row("sta", "crosta", 50.0, 72.0),
+                row("sta", "torch", 80.0, 710.0),
+            ],
+            vec![
+                row("sta", "crosta", 40.0, 71.0),
+                row("sta", "torch", 100.0, 705.0),
+            ],
+        ];
+        let rows = combine_rounds(&rounds);
+        assert_eq!(rows.len(), 2);
+        assert_eq!((rows[0].imp.as_str(), rows[0].median_ms), ("crosta", 40.0));
+        assert_eq!(rows[0].peak_rss_mb, Some(72.0));
+        assert_eq!((rows[1].imp.as_str(), rows[1].median_ms), ("torch", 80.0));
+        // Each round's own ratio, not the ratio of the medians (0.5).
+        let r = round_ratios(&rounds, "sta", "small");
+        assert_eq!(r, vec![0.5, 0.625, 0.4]);
+        assert!(round_ratios(&rounds, "lstm", "small").is_empty());
+    }
 
     #[test]
     fn median_takes_the_middle_of_sorted_values() {
