@@ -209,7 +209,6 @@ impl AdamW {
         let b2f = self.betas.1;
         let one_m_b2 = (1.0 - b2) as f32;
         let eps = self.eps;
-        let apply_decay = self.weight_decay != 0.0;
         // States first (serially), then the element-wise updates over parameters in parallel:
         // each parameter's update is independent, so results do not depend on the split.
         let mut work: Vec<(&mut Tensor, &Tensor, &mut AdamState)> = Vec::new();
@@ -238,7 +237,7 @@ impl AdamW {
             } = &mut **st;
             let coefs = AdamCoefs {
                 grad_scale,
-                decay: if apply_decay { decay } else { 1.0 },
+                decay,
                 one_m_b1,
                 b2: b2f,
                 one_m_b2,
@@ -524,7 +523,7 @@ impl Optimizer for Sgd {
 #[derive(Clone, Copy)]
 struct AdamCoefs {
     grad_scale: f32,
-    /// `1 − lr·weight_decay` (1 without decay: `x·1` is `x`).
+    /// `1 − lr·weight_decay` (exactly 1 without decay, and `x·1` is `x`).
     decay: f32,
     one_m_b1: f32,
     b2: f32,

@@ -108,6 +108,13 @@ pub fn gemm_slices_with(
         "gemm: dst has {} elements, expected {m}×{n}",
         dst.len()
     );
+    check_operands(a, b, m, k, n);
+    // SAFETY: dst holds m·n initialized floats.
+    unsafe { gemm_raw(backend, dst.as_mut_ptr(), a, b, m, k, n, ta, tb, accumulate) }
+}
+
+/// Panics unless `a` holds `m·k` and `b` `k·n` floats (either may be stored transposed).
+fn check_operands(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) {
     assert_eq!(
         a.len(),
         m * k,
@@ -120,8 +127,6 @@ pub fn gemm_slices_with(
         "gemm: rhs has {} elements, expected {k}×{n}",
         b.len()
     );
-    // SAFETY: dst holds m·n initialized floats.
-    unsafe { gemm_raw(backend, dst.as_mut_ptr(), a, b, m, k, n, ta, tb, accumulate) }
 }
 
 /// A new row-major `m×n` buffer holding `op(a) · op(b)`, written by the product without a
@@ -136,18 +141,7 @@ pub fn gemm_new(
     ta: bool,
     tb: bool,
 ) -> Vec<f32> {
-    assert_eq!(
-        a.len(),
-        m * k,
-        "gemm: lhs has {} elements, expected {m}×{k}",
-        a.len()
-    );
-    assert_eq!(
-        b.len(),
-        k * n,
-        "gemm: rhs has {} elements, expected {k}×{n}",
-        b.len()
-    );
+    check_operands(a, b, m, k, n);
     let mut out = Vec::with_capacity(m * n);
     // SAFETY: without accumulation every backend writes each of the m·n elements before
     // reading it (`gemm_raw`), so all of them are initialized before the length is set.
@@ -192,12 +186,8 @@ unsafe fn gemm_raw(
     if m == 0 || n == 0 {
         return;
     }
-    if k == 0
-        || matches!(
-            backend.resolve(m, k, n, ta, tb),
-            Backend::Kernel | Backend::Gemm
-        )
-    {
+    let resolved = backend.resolve(m, k, n, ta, tb);
+    if k == 0 || matches!(resolved, Backend::Kernel | Backend::Gemm) {
         // Empty depth gives zeros; these two backends get an initialized output.
         if !accumulate {
             std::ptr::write_bytes(dst, 0, m * n);
@@ -207,7 +197,7 @@ unsafe fn gemm_raw(
         }
     }
     let flops = 2 * m * k * n;
-    match backend.resolve(m, k, n, ta, tb) {
+    match resolved {
         Backend::Kernel => {
             let isa = detected_isa();
             let parallel = !in_worker() && num_threads() > 1;

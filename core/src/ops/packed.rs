@@ -570,9 +570,9 @@ fn pack_into(dst: &mut [f32], b: &[f32], k: usize, n: usize, tb: bool) {
 /// operands.
 ///
 /// # Safety
-/// `dst` is valid for writes of `m·n` floats (and for reads, initialized, when `accumulate`);
-/// without `accumulate` every element is written before any is read, so it may be
-/// uninitialized.
+/// `m`, `n`, `k` are non-zero; `dst` is valid for writes of `m·n` floats (and for reads,
+/// initialized, when `accumulate`); without `accumulate` every element is written before any
+/// is read, so it may be uninitialized.
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn pack_and_gemm(
     dst: *mut f32,
@@ -590,15 +590,8 @@ pub(crate) unsafe fn pack_and_gemm(
         static BUF: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
     assert!(a.len() >= m * k && b.len() >= k * n);
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            std::ptr::write_bytes(dst, 0, m * n);
-        }
-        return;
-    }
+    // Its one caller (`gemm_raw`) has already handled empty products.
+    debug_assert!(m > 0 && n > 0 && k > 0);
     let isa = detected_isa();
     assert!(
         !ta || isa == Isa::Avx512,
