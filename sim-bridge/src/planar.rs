@@ -1,10 +1,13 @@
 //! `PlanarEnv`: the embedded planar world stepping both tasks — joint model, grasping, the
 //! wall blocking a held peg, success/failure checks, observations and the top-down camera.
 
-use crate::contact::{peg_grasp_ok, peg_hits_wall, peg_inserted, puck_grasp_ok, GRIP_HOLD};
+use crate::contact::{
+    peg_grasp_ok, peg_grasp_pose, peg_hits_wall, peg_in_slot_frame, peg_inserted, puck_grasp_ok,
+    GRIP_HOLD,
+};
 use crate::env::{Env, FailureKind, Observation, StepInfo, StepResult, WorldView};
 use crate::error::{Result, SimError};
-use crate::geom::Pose2;
+use crate::geom::{wrap_angle, Pose2};
 use crate::joints::{ArmState, CONTROL_HZ};
 use crate::kinematics::{tool_pose, NUM_JOINTS};
 use crate::render::Canvas;
@@ -123,11 +126,21 @@ impl PlanarEnv {
         proprio.push(self.arm.grip);
         let mut extero = Vec::with_capacity(self.task.extero_dim());
         let o = &self.object;
+        // The tool pose and tool/object offsets follow ManiSkill's state convention (its state
+        // observations carry `tcp_pose` and `tcp_to_obj_pos`): the precision the task needs
+        // (a few mm) is then an input, not a forward-kinematics function to be learned.
+        let tool = tool_pose(&self.arm.q);
         match self.task {
             TaskKind::Peg => {
                 let s = &self.goals[0];
                 extero.extend_from_slice(&[o.x, o.y, o.theta.cos(), o.theta.sin()]);
                 extero.extend_from_slice(&[s.x, s.y, s.theta.cos(), s.theta.sin()]);
+                extero.extend_from_slice(&[tool.x, tool.y, tool.theta.cos(), tool.theta.sin()]);
+                let g = peg_grasp_pose(o);
+                let l = g.to_local(tool.pos());
+                extero.extend_from_slice(&[l.x, l.y, wrap_angle(tool.theta - g.theta)]);
+                let (d, v, e) = peg_in_slot_frame(o, s);
+                extero.extend_from_slice(&[d, v, e]);
             }
             TaskKind::Recall => {
                 extero.extend_from_slice(&[o.x, o.y]);
@@ -141,6 +154,7 @@ impl PlanarEnv {
                         0.0
                     });
                 }
+                extero.extend_from_slice(&[tool.x, tool.y, o.x - tool.x, o.y - tool.y]);
             }
         }
         let mut rgb = Vec::new();

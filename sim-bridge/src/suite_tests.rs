@@ -9,6 +9,7 @@ use crate::geom::Pose2;
 use crate::perturb::PerturbConfig;
 use crate::registry::{list_tasks, make_env, make_expert, make_planar, EnvOptions};
 use crate::render::{BACKGROUND, PEG};
+use crate::tasks::NUM_ZONES;
 use crate::vec_env::{BatchObs, VecEnv};
 
 fn run(
@@ -157,7 +158,7 @@ fn recall_needs_the_cue() {
     for e in &good {
         let cue_seen: Vec<usize> = (0..e.len)
             .filter(|t| {
-                e.extero[t * e.extero_dim + 8..(t + 1) * e.extero_dim]
+                e.extero[t * e.extero_dim + 8..t * e.extero_dim + 8 + NUM_ZONES]
                     .iter()
                     .any(|v| *v > 0.5)
             })
@@ -286,7 +287,7 @@ fn vec_env_batches_and_auto_resets() {
     let obs = v.reset();
     assert_eq!(
         (obs.batch, obs.proprio.len(), obs.extero.len()),
-        (3, 12, 24)
+        (3, 12, 3 * 18)
     );
     assert_eq!(obs.rgb[0].data.len(), 3 * 32 * 32 * 3);
     assert!(obs.episode_start.iter().all(|s| *s));

@@ -68,14 +68,16 @@ impl TaskKind {
     }
 
     /// Length of the extero vector.
-    /// Peg: `[peg_x, peg_y, cos θ, sin θ, slot_x, slot_y, cos φ, sin φ]` (peg centre, tail → head
-    /// heading; slot entrance centre, insertion direction). Recall: `[puck_x, puck_y,
-    /// zone0_x, zone0_y, zone1_x, zone1_y, zone2_x, zone2_y, cue0, cue1, cue2]` (cue one-hot only
-    /// while visible, zeros otherwise).
+    /// Peg: `[peg_x, peg_y, cos θ, sin θ, slot_x, slot_y, cos φ, sin φ, tool_x, tool_y, cos ψ,
+    /// sin ψ, gx, gy, gψ, d, v, e]` (peg centre, tail → head heading; slot entrance centre,
+    /// insertion direction; tool pose; the tool in the peg's grasp frame (along, lateral, angle);
+    /// the peg head in the slot frame (depth, lateral, angle)). Recall: `[puck_x, puck_y,
+    /// zone0_x, zone0_y, zone1_x, zone1_y, zone2_x, zone2_y, cue0, cue1, cue2, tool_x, tool_y,
+    /// puck_x − tool_x, puck_y − tool_y]` (cue one-hot only while visible, zeros otherwise).
     pub fn extero_dim(self) -> usize {
         match self {
-            TaskKind::Peg => 8,
-            TaskKind::Recall => 2 + 2 * NUM_ZONES + NUM_ZONES,
+            TaskKind::Peg => 18,
+            TaskKind::Recall => 2 + 2 * NUM_ZONES + NUM_ZONES + 4,
         }
     }
 
