@@ -470,13 +470,28 @@ impl ParamStore {
 
     /// Like [`ParamStore::load`] from an already opened file.
     pub fn load_from(&mut self, file: &SafeFile) -> Result<()> {
-        let values = self.read_params(file)?;
+        self.load_from_allowing(file, &[])
+    }
+
+    /// Like [`ParamStore::load_from`], also accepting tensors whose names start with one of
+    /// `other_prefixes` (data that the caller reads itself, e.g. `normalizer.` statistics).
+    pub fn load_from_allowing(&mut self, file: &SafeFile, other_prefixes: &[&str]) -> Result<()> {
+        let values = self.read_params_allowing(file, other_prefixes)?;
         self.apply_params(values);
         Ok(())
     }
 
     /// Validates `file` against this store and reads every parameter, changing nothing.
     pub(crate) fn read_params(&self, file: &SafeFile) -> Result<Vec<(ParamId, Tensor)>> {
+        self.read_params_allowing(file, &[])
+    }
+
+    /// [`ParamStore::read_params`], tolerating extra tensors under `other_prefixes`.
+    fn read_params_allowing(
+        &self,
+        file: &SafeFile,
+        other_prefixes: &[&str],
+    ) -> Result<Vec<(ParamId, Tensor)>> {
         let path = pstr(file.path());
         let mut values = Vec::with_capacity(self.len());
         for (id, p) in self.iter() {
@@ -498,7 +513,9 @@ impl ParamStore {
             values.push((id, file.f32(&p.name)?));
         }
         for name in file.names() {
-            if self.id(&name).is_none() && !name.starts_with(OPTIM_PREFIX) {
+            let allowed = name.starts_with(OPTIM_PREFIX)
+                || other_prefixes.iter().any(|p| name.starts_with(p));
+            if self.id(&name).is_none() && !allowed {
                 return Err(AutogradError::UnexpectedTensor { path, name });
             }
         }

@@ -1,14 +1,21 @@
 //! Policy checkpoints: one safetensors file with every parameter under its PyTorch
 //! `state_dict` name and metadata `format`, `format_version`, `config` (JSON), `env_spec` (JSON).
 //!
+//! A policy with a [`Normalizer`] also stores its statistics as `normalizer.{proprio,extero,
+//! action}.{mean,std}` (1-D f32); [`load_policy`] then returns a [`NormalizedPolicy`]. Files
+//! without them (older checkpoints, runs with `normalize` off) load as the bare model.
+//!
 //! Loading checks everything: format and version, config (unknown arch, invalid sizes), spec,
-//! missing/extra tensors and shapes (naming the tensor and both shapes), corrupt files.
+//! missing/extra tensors and shapes (naming the tensor and both shapes), the normalizer's
+//! lengths / finiteness / std > 0, corrupt files.
 
 use crate::config::ModelConfig;
 use crate::error::{pstr, ModelError, Result};
+use crate::normalize::{Normalizer, NORMALIZER_PREFIX};
+use crate::normalized_policy::NormalizedPolicy;
 use crate::policy::{build_policy, Policy};
 use crosta_autograd::{SafeFile, SafeWriter};
-use crosta_core::EnvSpec;
+use crosta_core::{EnvSpec, Tensor};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -45,8 +52,20 @@ pub fn save_policy(
     for (_, p) in policy.params().iter() {
         w = w.f32(p.name.clone(), &p.value);
     }
+    let norm = normalizer_tensors(policy);
+    for (name, t) in &norm {
+        w = w.f32(name.clone(), t);
+    }
     w.write_atomic(path)?;
     Ok(())
+}
+
+/// The `normalizer.*` tensors of `policy` (none without a normalizer).
+pub(crate) fn normalizer_tensors(policy: &dyn Policy) -> Vec<(String, Tensor)> {
+    policy
+        .normalizer()
+        .map(Normalizer::tensors)
+        .unwrap_or_default()
 }
 
 /// The metadata of a checkpoint (format checked), its config and env spec.
@@ -86,14 +105,29 @@ pub fn read_policy_meta(
     Ok((cfg, spec, meta))
 }
 
-/// Loads a policy saved by [`save_policy`].
+/// Loads a policy saved by [`save_policy`] (wrapped in its normalizer when it has one).
 pub fn load_policy(path: impl AsRef<Path>) -> Result<Box<dyn Policy>> {
     let file = SafeFile::open(path.as_ref())?;
     let (cfg, spec, _) = read_policy_meta(&file)?;
-    let mut policy = build_policy(&cfg, &spec, 0).map_err(|e| ModelError::Checkpoint {
+    policy_from(&file, &cfg, &spec)
+}
+
+/// The policy stored in `file` whose metadata gave `cfg` and `spec`: model, parameters and
+/// normalizer (other tensors under the optimizer's prefix are left to the caller).
+pub(crate) fn policy_from(
+    file: &SafeFile,
+    cfg: &ModelConfig,
+    spec: &EnvSpec,
+) -> Result<Box<dyn Policy>> {
+    let mut policy = build_policy(cfg, spec, 0).map_err(|e| ModelError::Checkpoint {
         path: pstr(file.path()),
         detail: format!("cannot build the model it describes: {e}"),
     })?;
-    policy.params_mut().load_from(&file)?;
-    Ok(policy)
+    policy
+        .params_mut()
+        .load_from_allowing(file, &[NORMALIZER_PREFIX])?;
+    Ok(match Normalizer::read(file, spec)? {
+        Some(n) => Box::new(NormalizedPolicy::new(policy, n)?),
+        None => policy,
+    })
 }

@@ -10,6 +10,8 @@ pub mod checkpoint;
 pub mod config;
 pub mod encoder;
 mod nn;
+pub mod normalize;
+pub mod normalized_policy;
 pub mod policy;
 #[cfg(test)]
 mod policy_tests;
@@ -22,6 +24,8 @@ mod xattn;
 
 pub use checkpoint::{load_policy, save_policy};
 pub use config::{Arch, ModelConfig};
+pub use normalize::{Affine, Normalizer};
+pub use normalized_policy::NormalizedPolicy;
 pub use policy::{build_policy, EpisodeState, Policy, SeqBatch, StepMode, StepObs};
 pub use report::param_report;
 

@@ -8,6 +8,7 @@
 
 use crate::config::{Arch, ModelConfig};
 use crate::error::{ModelError, Result};
+use crate::normalize::Normalizer;
 use crate::window_buf::ObsWindow;
 use crosta_autograd::{Graph, ParamStore, Var};
 use crosta_core::{EnvSpec, Tensor, TensorU8};
@@ -142,6 +143,12 @@ pub trait Policy: Send + Sync {
     /// STA weights of env `env` at its latest step when `state.record_attention` was set
     /// (None for other archs or when nothing was recorded).
     fn attention_maps(&self, _state: &EpisodeState, _env: usize) -> Option<AttentionMaps> {
+        None
+    }
+    /// The per-feature normalization applied around the model (Some for a
+    /// [`NormalizedPolicy`](crate::normalized_policy::NormalizedPolicy), whose inputs and
+    /// outputs are nevertheless raw units).
+    fn normalizer(&self) -> Option<&Normalizer> {
         None
     }
 }

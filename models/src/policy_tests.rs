@@ -3,6 +3,8 @@
 
 use crate::checkpoint::{load_policy, save_policy};
 use crate::config::{Arch, ModelConfig};
+use crate::normalize::{Affine, Normalizer};
+use crate::normalized_policy::NormalizedPolicy;
 use crate::policy::{build_policy, Policy, SeqBatch, StepMode, StepObs};
 use crate::report::{format_param_report, param_report};
 use crosta_autograd::{AdamW, Graph, Optimizer};
@@ -149,6 +151,12 @@ fn assert_close(a: &Tensor, b: &Tensor, what: &str) {
 /// One env, 25 steps (> k = 15), masked steps included: step == sequence over the window.
 fn check_single_episode(arch: Arch, spec: &EnvSpec, mode: StepMode) {
     let p = build_policy(&tiny(arch), spec, 7).unwrap();
+    check_single_episode_of(&*p, spec, mode);
+}
+
+/// [`check_single_episode`] for a given policy (bare or wrapped).
+fn check_single_episode_of(p: &dyn Policy, spec: &EnvSpec, mode: StepMode) {
+    let arch = p.config().arch;
     let s = stream(spec, 25, 11, &[4, 5, 6, 19]);
     let mut st = p.new_state(1).with_mode(mode);
     let mut outs = Vec::new();
@@ -158,7 +166,7 @@ fn check_single_episode(arch: Arch, spec: &EnvSpec, mode: StepMode) {
                 .unwrap(),
         );
     }
-    let head = seq_actions(&*p, &s, 0..16);
+    let head = seq_actions(p, &s, 0..16);
     for (t, o) in outs.iter().enumerate().take(16) {
         assert_close(
             &o.select(0, 0),
@@ -168,9 +176,9 @@ fn check_single_episode(arch: Arch, spec: &EnvSpec, mode: StepMode) {
     }
     match mode {
         StepMode::Exact => {
-            let full = seq_actions(&*p, &s, 0..25);
+            let full = seq_actions(p, &s, 0..25);
             for end in [20usize, 25] {
-                let w = seq_actions(&*p, &s, end - 16..end);
+                let w = seq_actions(p, &s, end - 16..end);
                 assert_close(
                     &outs[end - 1].select(0, 0),
                     &w.select(0, 15),
@@ -184,10 +192,10 @@ fn check_single_episode(arch: Arch, spec: &EnvSpec, mode: StepMode) {
             }
         }
         StepMode::Cached => {
-            let full = seq_actions(&*p, &s, 0..25);
+            let full = seq_actions(p, &s, 0..25);
             if arch != Arch::Nohist {
                 // Sliding-window attention over 2 layers reaches past W(t): the modes differ.
-                let w = seq_actions(&*p, &s, 9..25);
+                let w = seq_actions(p, &s, 9..25);
                 let d = outs[24].select(0, 0).max_abs_diff(&w.select(0, 15));
                 assert!(
                     d > 1e-6,
@@ -442,6 +450,7 @@ fn checkpoint_roundtrip_all_archs() {
         meta.insert("step".to_string(), "12".to_string());
         save_policy(&path, &*p, &meta).unwrap();
         let q = load_policy(&path).unwrap();
+        assert!(q.normalizer().is_none(), "no normalizer saved, none loaded");
         assert_eq!(q.config(), p.config());
         assert_eq!(q.spec(), p.spec());
         let (ya, yb) = (seq_actions(&*p, &s, 0..5), seq_actions(&*q, &s, 0..5));
@@ -532,6 +541,215 @@ fn checkpoint_errors() {
     let mut reserved = BTreeMap::new();
     reserved.insert("config".to_string(), "x".to_string());
     assert!(save_policy(dir.path().join("r.safetensors"), &*p, &reserved).is_err());
+}
+
+/// A normalizer far from the identity (means up to ±3, stds 0.2..3) fitting `spec`.
+fn test_normalizer(spec: &EnvSpec, seed: u64) -> Normalizer {
+    let mut rng = Rng::new(seed);
+    let mut affine = |n: usize| Affine {
+        mean: (0..n).map(|_| rng.uniform_range(-3.0, 3.0)).collect(),
+        std: (0..n).map(|_| rng.uniform_range(0.2, 3.0)).collect(),
+    };
+    Normalizer {
+        proprio: affine(spec.proprio_dim),
+        extero: (spec.extero_dim > 0).then(|| affine(spec.extero_dim)),
+        action: affine(spec.action_dim),
+    }
+}
+
+fn normalized(arch: Arch, spec: &EnvSpec, seed: u64) -> NormalizedPolicy {
+    let inner = build_policy(&tiny(arch), spec, seed).unwrap();
+    NormalizedPolicy::new(inner, test_normalizer(spec, seed + 1)).unwrap()
+}
+
+/// The wrapper is `denormalize ∘ inner ∘ normalize` in sequence mode, and its step mode
+/// equals its sequence mode (both step modes), for every architecture family.
+#[test]
+fn normalized_policy_step_equals_sequence_and_wraps_the_inner_model() {
+    let state = state_spec();
+    for arch in [Arch::Sta, Arch::Xattn, Arch::Sa, Arch::Tcn, Arch::Lstm] {
+        let p = normalized(arch, &state, 30);
+        let n = p.normalizer().unwrap().clone();
+        let s = stream(&state, 6, 31, &[2]);
+        let raw = seq_actions(&p, &s, 0..6);
+        let ns = Stream {
+            proprio: n.proprio.normalize(&s.proprio),
+            extero: s
+                .extero
+                .as_ref()
+                .map(|e| n.extero.as_ref().unwrap().normalize(e)),
+            rgb: s.rgb.clone(),
+            present: s.present.clone(),
+        };
+        let want = n.action.denormalize(&seq_actions(p.inner(), &ns, 0..6));
+        assert_close(
+            &raw,
+            &want,
+            &format!("{arch:?} wrapper = denorm ∘ inner ∘ norm"),
+        );
+        assert!(
+            raw.max_abs_diff(&seq_actions(p.inner(), &s, 0..6)) > 1e-3,
+            "{arch:?}: the normalizer has no effect"
+        );
+        check_single_episode_of(&p, &state, StepMode::Exact);
+        if !matches!(arch, Arch::Tcn | Arch::Lstm) {
+            check_single_episode_of(&p, &state, StepMode::Cached);
+        }
+    }
+    // cameras and no extero: images pass through unchanged
+    let cam = spec(3, 0, 2, 1);
+    check_single_episode_of(&normalized(Arch::Sta, &cam, 40), &cam, StepMode::Exact);
+}
+
+#[test]
+fn normalized_policy_refuses_a_misfit_or_second_normalizer() {
+    let spec = state_spec();
+    let inner = || build_policy(&tiny(Arch::Sta), &spec, 0).unwrap();
+    let mut n = test_normalizer(&spec, 1);
+    n.action.std[1] = 0.0;
+    let e = NormalizedPolicy::new(inner(), n).err().unwrap().to_string();
+    assert!(
+        e.contains("normalizer.action.std") && e.contains("> 0"),
+        "{e}"
+    );
+    let mut n = test_normalizer(&spec, 1);
+    n.extero = None;
+    let e = NormalizedPolicy::new(inner(), n).err().unwrap().to_string();
+    assert!(
+        e.contains("normalizer.extero.mean") && e.contains("extero_dim 5"),
+        "{e}"
+    );
+    let twice = Box::new(normalized(Arch::Sta, &spec, 2));
+    let e = NormalizedPolicy::new(twice, test_normalizer(&spec, 1))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("already"), "{e}");
+}
+
+#[test]
+fn checkpoint_roundtrip_with_normalizer() {
+    let dir = tempfile::tempdir().unwrap();
+    for (spec, arch) in [(state_spec(), Arch::Sta), (spec(3, 0, 2, 1), Arch::Lstm)] {
+        let p = normalized(arch, &spec, 12);
+        let path = dir.path().join(format!("{}.safetensors", arch.name()));
+        save_policy(&path, &p, &BTreeMap::new()).unwrap();
+        let names = crosta_autograd::SafeFile::open(&path).unwrap().names();
+        let stats: Vec<&String> = names
+            .iter()
+            .filter(|n| n.starts_with("normalizer."))
+            .collect();
+        assert_eq!(
+            stats.len(),
+            if spec.extero_dim > 0 { 6 } else { 4 },
+            "{stats:?}"
+        );
+        let q = load_policy(&path).unwrap();
+        assert_eq!(q.normalizer(), p.normalizer());
+        assert_eq!(params_of(&*q), params_of(&p));
+        let s = stream(&spec, 5, 13, &[1]);
+        assert_eq!(
+            seq_actions(&p, &s, 0..5).data(),
+            seq_actions(&*q, &s, 0..5).data()
+        );
+        let mut st = q.new_state(1);
+        let y = q.step(&mut st, &obs_of(std::slice::from_ref(&s), &[0], &[true]));
+        assert_close(
+            &y.unwrap().select(0, 0),
+            &seq_actions(&p, &s, 0..1).select(0, 0),
+            "step",
+        );
+    }
+}
+
+fn params_of(p: &dyn Policy) -> Vec<(String, Vec<f32>)> {
+    p.params()
+        .iter()
+        .map(|(_, q)| (q.name.clone(), q.value.data().to_vec()))
+        .collect()
+}
+
+/// Named tensors of a checkpoint.
+type Named = Vec<(String, Tensor)>;
+
+/// Bad normalizer tensors in a checkpoint: one-line errors naming the tensor.
+#[test]
+fn checkpoint_normalizer_errors() {
+    use crosta_autograd::SafeWriter;
+    let dir = tempfile::tempdir().unwrap();
+    let spec = state_spec();
+    let p = normalized(Arch::Sta, &spec, 3);
+    let good = dir.path().join("good.safetensors");
+    save_policy(&good, &p, &BTreeMap::new()).unwrap();
+    let file = crosta_autograd::SafeFile::open(&good).unwrap();
+    let meta = file.metadata();
+    let tensors: Named = file
+        .names()
+        .into_iter()
+        .map(|n| (n.clone(), file.f32(&n).unwrap()))
+        .collect();
+    // Rewrites the checkpoint with `edit` applied; returns load's error (one line).
+    let load_edited = |case: &str, edit: &dyn Fn(&mut Named)| {
+        let mut ts = tensors.clone();
+        edit(&mut ts);
+        let path = dir.path().join(format!("{case}.safetensors"));
+        let mut w = SafeWriter::new().metadata(&meta);
+        for (n, t) in &ts {
+            w = w.f32(n.clone(), t);
+        }
+        w.write_atomic(&path).unwrap();
+        let e = load_policy(&path).err().unwrap().to_string();
+        assert_eq!(e.lines().count(), 1, "{case}: {e}");
+        e
+    };
+    let set = |name: &'static str, t: Tensor| {
+        move |ts: &mut Named| {
+            ts.iter_mut().find(|(n, _)| n == name).unwrap().1 = t.clone();
+        }
+    };
+    let e = load_edited("len", &set("normalizer.proprio.mean", Tensor::zeros(&[4])));
+    assert!(
+        e.contains("normalizer.proprio.mean") && e.contains("4 values, expected 3"),
+        "{e}"
+    );
+    let nan = Tensor::from_vec(vec![1.0, f32::NAN, 1.0, 1.0, 1.0], &[5]);
+    let e = load_edited("nan", &set("normalizer.extero.mean", nan));
+    assert!(
+        e.contains("normalizer.extero.mean") && e.contains("NaN"),
+        "{e}"
+    );
+    let e = load_edited("zero", &set("normalizer.action.std", Tensor::zeros(&[3])));
+    assert!(
+        e.contains("normalizer.action.std") && e.contains("> 0"),
+        "{e}"
+    );
+    let neg = Tensor::from_vec(vec![1.0, -0.5, 1.0], &[3]);
+    let e = load_edited("neg", &set("normalizer.proprio.std", neg));
+    assert!(
+        e.contains("normalizer.proprio.std") && e.contains("-0.5"),
+        "{e}"
+    );
+    let e = load_edited("2d", &set("normalizer.action.mean", Tensor::zeros(&[1, 3])));
+    assert!(
+        e.contains("normalizer.action.mean") && e.contains("[1, 3]"),
+        "{e}"
+    );
+    let e = load_edited("missing", &|ts| {
+        ts.retain(|(n, _)| n != "normalizer.action.std")
+    });
+    assert!(
+        e.contains("normalizer.action.std") && e.contains("missing"),
+        "{e}"
+    );
+    let e = load_edited("unknown", &|ts| {
+        ts.push(("normalizer.goal.mean".into(), Tensor::zeros(&[2])))
+    });
+    assert!(e.contains("normalizer.goal.mean"), "{e}");
+    // a model parameter still cannot hide among them
+    let e = load_edited("extra", &|ts| {
+        ts.push(("blocks.9.bogus".into(), Tensor::zeros(&[2])))
+    });
+    assert!(e.contains("blocks.9.bogus"), "{e}");
 }
 
 #[test]

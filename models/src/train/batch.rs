@@ -3,7 +3,8 @@
 
 use super::sampler::{temporal_mask, Window};
 use crate::data::Dataset;
-use crate::error::{ModelError, Result};
+use crate::error::{pstr, ModelError, Result};
+use crate::normalize::{Normalizer, StatsBuilder};
 use crate::policy::SeqBatch;
 use crosta_core::{EnvSpec, Tensor, TensorU8};
 
@@ -109,6 +110,16 @@ impl<'d> TrainData<'d> {
             episodes,
             ds,
         })
+    }
+
+    /// The dataset's normalization statistics ([`Normalizer::from_dataset`], from the
+    /// episodes already in memory).
+    pub fn normalizer(&self) -> Result<Normalizer> {
+        let mut acc = StatsBuilder::new(&self.spec);
+        for ep in &self.episodes {
+            acc.add_episode(&ep.proprio, ep.extero.as_ref(), &ep.action, &ep.clean);
+        }
+        acc.finish(&pstr(self.ds.dir()))
     }
 
     /// Episode lengths, in order.

@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 ///
 /// Defaults and why: AdamW with PyTorch's betas/eps, lr 8e-5 and batch 16 (paper table),
 /// weight decay 0.01 (PyTorch's AdamW default; the paper states no other value), gradient
-/// clipping at global norm 1.0, constant lr (no warmup, no cosine), windows of 16 steps.
+/// clipping at global norm 1.0, constant lr (no warmup, no cosine), windows of 16 steps,
+/// per-feature normalization of observations and actions (LeRobot / robomimic practice).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
@@ -48,6 +49,11 @@ pub struct TrainConfig {
     pub window_len: usize,
     /// Show the progress line on stderr.
     pub progress: bool,
+    /// Per-feature mean/std normalization of proprio, extero and actions from the dataset
+    /// ([`crate::normalize`]), stored in the checkpoints; the loss is in normalized action
+    /// units. On by default (a `train.config` written before the field existed loads with it
+    /// on, but a resume follows its checkpoint: no statistics there, no normalization).
+    pub normalize: bool,
 }
 
 impl Default for TrainConfig {
@@ -70,6 +76,7 @@ impl Default for TrainConfig {
             log_every: 10,
             window_len: 16,
             progress: true,
+            normalize: true,
         }
     }
 }

@@ -1,10 +1,11 @@
 //! One optimizer step, data-parallel over threads: the batch is split into chunks, each
 //! chunk's forward/backward runs on its own `Graph` in rayon, gradients are summed in order.
 //!
-//! Each chunk's masked-MSE is weighted by its share of supervised rows, so the total is the
-//! loss of the whole batch (one mean over all supervised rows, as with one thread). Kernels
-//! run sequentially inside rayon workers; with one chunk the step runs on the calling thread
-//! and kernels may use the pool themselves. Fixed seed + chunk count ⇒ bitwise-equal results.
+//! Each chunk's masked-MSE (in normalized action units when the policy has a normalizer) is
+//! weighted by its share of supervised rows, so the total is the loss of the whole batch (one
+//! mean over all supervised rows, as with one thread). Kernels run sequentially inside rayon
+//! workers; with one chunk the step runs on the calling thread and kernels may use the pool
+//! themselves. Fixed seed + chunk count ⇒ bitwise-equal results.
 
 use super::batch::TrainBatch;
 use crate::error::{ModelError, Result};
@@ -38,7 +39,15 @@ fn chunk_grads(policy: &dyn Policy, c: &TrainBatch, weight: f32) -> Result<(f32,
             found: format!("{ps:?}"),
         });
     }
-    let target = g.constant(c.targets.clone());
+    // With a normalizer the loss is the MSE in normalized action units, ((pred − target)/std)²
+    // per dimension: its gradient is that of the inner model trained on normalized targets.
+    let (pred, target) = match policy.normalizer() {
+        Some(n) => (
+            n.action.normalize_var(&g, pred),
+            g.constant(n.action.normalize(&c.targets)),
+        ),
+        None => (pred, g.constant(c.targets.clone())),
+    };
     let loss = g.mse_masked(pred, target, &c.row_mask);
     let scaled = g.scale(loss, weight);
     let value = g.value(scaled).item();

@@ -1,11 +1,14 @@
 //! Trainer tests: falling loss, clean-only loss, temporal masks, padding, determinism over
-//! seeds and threads, exact resume, NaN/Inf stops, spec mismatch, validation callback.
+//! seeds and threads, exact resume, NaN/Inf stops, spec mismatch, validation callback,
+//! normalization (loss in normalized units, statistics in checkpoints and on resume).
 
 use super::*;
 use crate::checkpoint::load_policy;
 use crate::config::{Arch, ModelConfig};
 use crate::data::{Dataset, DatasetWriter, EpisodeMeta, EpisodeRecord};
 use crate::error::ModelError;
+use crate::normalize::{Affine, Normalizer};
+use crate::normalized_policy::NormalizedPolicy;
 use crate::policy::{build_policy, Policy};
 use crosta_autograd::SafeFile;
 use crosta_core::rng::{normal_tensor, Rng};
@@ -356,6 +359,8 @@ fn non_finite_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint() {
     c.batch = 1;
     c.seed = seed;
     c.ckpt_every = 1;
+    // Normalization would scale the outlier down to a finite loss (std over the data).
+    c.normalize = false;
     let run = d.path().join("run");
     let policy = build_policy(&tiny(Arch::Sta), ds.spec(), 1).unwrap();
     let mut t = Trainer::new(policy, &ds, c, &run).unwrap();
@@ -491,4 +496,203 @@ fn chunked_gradients_match_one_chunk() {
         vec![2, 2, 1]
     );
     assert!(time_train_steps(&mut *p1, &batch, 1, 1).unwrap() > 0.0);
+}
+
+/// A normalizer far from the identity for `spec(3)`.
+fn test_normalizer(sp: &EnvSpec) -> Normalizer {
+    let affine = |n: usize, k: f32| Affine {
+        mean: (0..n).map(|i| k * (i as f32 - 1.0)).collect(),
+        std: (0..n).map(|i| 0.3 + k * i as f32).collect(),
+    };
+    Normalizer {
+        proprio: affine(sp.proprio_dim, 0.5),
+        extero: Some(affine(sp.extero_dim, 1.5)),
+        action: affine(sp.action_dim, 2.0),
+    }
+}
+
+#[test]
+fn normalized_loss_is_the_mse_in_normalized_action_units() {
+    let sp = spec(3);
+    let mut b = synthetic_batch(&sp, 3, 5, 11);
+    for (i, m) in b.row_mask.iter_mut().enumerate() {
+        *m = if i % 4 == 1 { 0.0 } else { 1.0 };
+    }
+    let n = test_normalizer(&sp);
+    let inner = build_policy(&tiny(Arch::Sta), &sp, 4).unwrap();
+    let mut p = NormalizedPolicy::new(inner, n.clone()).unwrap();
+    let (loss, rows) = compute_gradients(&mut p, &b, 1).unwrap();
+    // by hand: raw predictions of the wrapper, Σ mask·Σ_a ((pred − target)/std_a)² / (A·Σ mask)
+    let g = crosta_autograd::Graph::inference();
+    let pred = g.value(p.forward_sequence(&g, &b.seq).unwrap());
+    let a = sp.action_dim;
+    let mut sum = 0.0f64;
+    for ((pr, tr), &m) in pred
+        .data()
+        .chunks_exact(a)
+        .zip(b.targets.data().chunks_exact(a))
+        .zip(&b.row_mask)
+    {
+        for j in 0..a {
+            let d = (pr[j] as f64 - tr[j] as f64) / n.action.std[j] as f64;
+            sum += m as f64 * d * d;
+        }
+    }
+    let want = sum / (a * rows) as f64;
+    assert_eq!(rows, 11);
+    assert!(
+        (loss as f64 - want).abs() <= 1e-5 * want,
+        "loss {loss} vs hand-computed {want}"
+    );
+    // the plain MSE in raw units is a different number (the test can tell them apart)
+    let raw = g.value(g.mse_masked(
+        g.constant((*pred).clone()),
+        g.constant(b.targets.clone()),
+        &b.row_mask,
+    ));
+    assert!(
+        (raw.item() as f64 - want).abs() > 0.1 * want,
+        "{} vs {want}",
+        raw.item()
+    );
+    // gradients = the inner model trained on normalized inputs and targets
+    let mut inner = build_policy(&tiny(Arch::Sta), &sp, 4).unwrap();
+    let mut nb = b.clone();
+    nb.seq.proprio = n.proprio.normalize(&b.seq.proprio);
+    nb.seq.extero = Some(
+        n.extero
+            .as_ref()
+            .unwrap()
+            .normalize(b.seq.extero.as_ref().unwrap()),
+    );
+    nb.targets = n.action.normalize(&b.targets);
+    let (inner_loss, _) = compute_gradients(&mut *inner, &nb, 1).unwrap();
+    assert!(
+        (inner_loss - loss).abs() <= 1e-5 * loss,
+        "{inner_loss} vs {loss}"
+    );
+    let mut compared = 0;
+    for ((_, x), (_, y)) in p.params().iter().zip(inner.params().iter()) {
+        match (x.grad.as_ref(), y.grad.as_ref()) {
+            (None, None) => {} // e.g. the mask token: no masked step in the batch
+            (Some(gx), Some(gy)) => {
+                compared += 1;
+                let scale = gy.data().iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                let d = gx.max_abs_diff(gy);
+                assert!(
+                    d <= 1e-4 * scale.max(1e-3),
+                    "{}: gradient differs by {d} (max {scale})",
+                    x.name
+                );
+            }
+            _ => panic!("{}: gradient in one run only", x.name),
+        }
+    }
+    assert!(
+        compared + 1 >= p.params().len(),
+        "{compared} gradients compared"
+    );
+}
+#[test]
+fn trainer_normalizes_by_default_and_checkpoints_carry_the_statistics() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = write_ds(&d.path().join("ds"), standard_eps());
+    let run = d.path().join("run");
+    let policy = build_policy(&tiny(Arch::Sta), ds.spec(), 1).unwrap();
+    let mut t = Trainer::new(policy, &ds, cfg(4), &run).unwrap();
+    let want = Normalizer::from_dataset(&ds).unwrap();
+    assert_eq!(t.policy().normalizer(), Some(&want));
+    t.run(None).unwrap();
+    for f in [LAST_CKPT, BEST_CKPT] {
+        let p = load_policy(run.join(f)).unwrap();
+        assert_eq!(p.normalizer(), Some(&want), "{f}");
+        assert_eq!(params_of(&*p), params_of(t.policy()), "{f}");
+    }
+    // off: no wrapper, no statistics in the files, raw-unit loss
+    let mut c = cfg(4);
+    c.normalize = false;
+    let off = d.path().join("off");
+    let p = train(&ds, &off, c, Arch::Sta);
+    assert!(p.normalizer().is_none());
+    assert!(load_policy(off.join(LAST_CKPT))
+        .unwrap()
+        .normalizer()
+        .is_none());
+    assert_ne!(losses(&off), losses(&run));
+    // a config JSON from before the field existed turns it on
+    assert!(
+        TrainConfig::from_json("{\"steps\": 3}", "t.json")
+            .unwrap()
+            .normalize
+    );
+}
+
+#[test]
+fn resume_uses_the_stored_statistics() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = write_ds(&d.path().join("ds"), standard_eps());
+    // same episode lengths (same windows), other values: other statistics
+    let mut other = standard_eps();
+    for ep in &mut other {
+        ep.action
+            .data_mut()
+            .iter_mut()
+            .for_each(|x| *x = *x * 3.0 + 1.0);
+    }
+    let ds2 = write_ds(&d.path().join("ds2"), other);
+    let stats = Normalizer::from_dataset(&ds).unwrap();
+    assert_ne!(Normalizer::from_dataset(&ds2).unwrap(), stats);
+    let run = d.path().join("run");
+    let policy = build_policy(&tiny(Arch::Sta), ds.spec(), 1).unwrap();
+    Trainer::new(policy, &ds, cfg(6), &run)
+        .unwrap()
+        .run_until(3, None)
+        .unwrap();
+    let mut t = Trainer::resume(&run, &ds2).unwrap();
+    assert_eq!(t.policy().normalizer(), Some(&stats));
+    t.run(None).unwrap();
+    assert_eq!(
+        load_policy(run.join(LAST_CKPT)).unwrap().normalizer(),
+        Some(&stats)
+    );
+}
+
+#[test]
+fn resume_of_a_run_from_before_normalization_stays_unnormalized() {
+    use crosta_autograd::SafeWriter;
+    let d = tempfile::tempdir().unwrap();
+    let ds = write_ds(&d.path().join("ds"), standard_eps());
+    let mut c = cfg(6);
+    c.normalize = false;
+    let straight = d.path().join("straight");
+    let p_straight = train(&ds, &straight, c.clone(), Arch::Sta);
+    let run = d.path().join("run");
+    let policy = build_policy(&tiny(Arch::Sta), ds.spec(), 1).unwrap();
+    Trainer::new(policy, &ds, c, &run)
+        .unwrap()
+        .run_until(3, None)
+        .unwrap();
+    // rewrite last.safetensors as an old build wrote it: train.config without `normalize`
+    let path = run.join(LAST_CKPT);
+    let file = SafeFile::open(&path).unwrap();
+    let mut meta = file.metadata();
+    let mut json: serde_json::Value = serde_json::from_str(&meta["train.config"]).unwrap();
+    assert!(json.as_object_mut().unwrap().remove("normalize").is_some());
+    meta.insert("train.config".into(), json.to_string());
+    let tensors: Vec<(String, Tensor)> = file
+        .names()
+        .into_iter()
+        .map(|n| (n.clone(), file.f32(&n).unwrap()))
+        .collect();
+    drop(file);
+    let mut w = SafeWriter::new().metadata(&meta);
+    for (n, t) in &tensors {
+        w = w.f32(n.clone(), t);
+    }
+    w.write_atomic(&path).unwrap();
+    let mut t = Trainer::resume(&run, &ds).unwrap();
+    assert!(!t.config().normalize && t.policy().normalizer().is_none());
+    t.run(None).unwrap();
+    assert_eq!(losses(&run), losses(&straight));
+    assert_eq!(params_of(t.policy()), params_of(&*p_straight));
 }

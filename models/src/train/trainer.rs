@@ -8,6 +8,11 @@
 //! straight run bitwise (same thread count). Without a validation callback, "best" is the
 //! lowest mean training loss over a validation interval.
 //!
+//! Normalization ([`TrainConfig::normalize`], on by default): a fresh run wraps the policy in
+//! a [`NormalizedPolicy`] with the dataset's statistics; the loss is then the MSE in
+//! normalized action units (see [`train_step`]). Checkpoints carry the statistics and a
+//! resumed run uses the stored ones.
+//!
 //! [`load_policy`]: crate::checkpoint::load_policy
 
 use super::batch::TrainData;
@@ -16,10 +21,12 @@ use super::metrics::{MetricsLog, MetricsRecord, Progress};
 use super::plot::write_curves;
 use super::sampler::WindowSampler;
 use super::step::train_step;
-use crate::checkpoint::{read_policy_meta, save_policy, POLICY_FORMAT, POLICY_FORMAT_VERSION};
+use crate::checkpoint::{normalizer_tensors, policy_from, read_policy_meta, save_policy};
+use crate::checkpoint::{POLICY_FORMAT, POLICY_FORMAT_VERSION};
 use crate::data::Dataset;
 use crate::error::{io_err, pstr, ModelError, Result};
-use crate::policy::{build_policy, Policy};
+use crate::normalized_policy::NormalizedPolicy;
+use crate::policy::Policy;
 use crosta_autograd::{AdamW, Optimizer, SafeFile, SafeWriter, TensorEntry};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -107,6 +114,8 @@ fn ckpt_err(path: &Path, detail: String) -> ModelError {
 impl<'d> Trainer<'d> {
     /// A fresh run of `policy` on `dataset` into `run_dir` (created; must not hold a run).
     /// Refuses a dataset whose spec does not fit the policy's, listing the differences.
+    /// With `cfg.normalize` the policy is wrapped in a [`NormalizedPolicy`] with the
+    /// dataset's statistics (a policy that carries a normalizer already keeps its own).
     pub fn new(
         policy: Box<dyn Policy>,
         dataset: &'d Dataset,
@@ -129,6 +138,11 @@ impl<'d> Trainer<'d> {
         }
         std::fs::create_dir_all(&run_dir).map_err(|e| io_err(&run_dir, e))?;
         let data = TrainData::load(dataset)?;
+        let policy: Box<dyn Policy> = if cfg.normalize && policy.normalizer().is_none() {
+            Box::new(NormalizedPolicy::new(policy, data.normalizer()?)?)
+        } else {
+            policy
+        };
         let sampler = WindowSampler::new(&data.lens(), cfg.window_len, cfg.seed)?;
         let (metrics, _) = MetricsLog::open(&run_dir, 0)?;
         let opt = AdamW::new(cfg.lr).with_weight_decay(cfg.weight_decay);
@@ -185,14 +199,15 @@ impl<'d> Trainer<'d> {
                 )
             })
         };
-        let cfg: TrainConfig = serde_json::from_str(get(CONFIG_KEY)?)
+        let mut cfg: TrainConfig = serde_json::from_str(get(CONFIG_KEY)?)
             .map_err(|e| ckpt_err(&path, format!("metadata '{CONFIG_KEY}' is invalid: {e}")))?;
         cfg.validate()?;
         let state: TrainState = serde_json::from_str(get(STATE_KEY)?)
             .map_err(|e| ckpt_err(&path, format!("metadata '{STATE_KEY}' is invalid: {e}")))?;
-        let mut policy = build_policy(&mcfg, &spec, 0)
-            .map_err(|e| ckpt_err(&path, format!("cannot build the model it describes: {e}")))?;
-        policy.params_mut().load_from(&file)?;
+        // The stored statistics, never recomputed ones: the run continues exactly. A run from
+        // before normalization existed has none (its config lacks the field: default on).
+        let policy = policy_from(&file, &mcfg, &spec)?;
+        cfg.normalize = policy.normalizer().is_some();
         let mut opt = AdamW::new(cfg.lr).with_weight_decay(cfg.weight_decay);
         opt.load_state(policy.params(), &file)?;
         dataset.check_compatible(policy.spec())?;
@@ -464,6 +479,10 @@ impl<'d> Trainer<'d> {
             w.add(p.name.clone(), TensorEntry::F32(&p.value));
         }
         for (name, t) in &optim_tensors {
+            w.add(name.clone(), TensorEntry::F32(t));
+        }
+        let norm_tensors = normalizer_tensors(policy);
+        for (name, t) in &norm_tensors {
             w.add(name.clone(), TensorEntry::F32(t));
         }
         w.write_atomic(self.run_dir.join(LAST_CKPT))?;
