@@ -68,6 +68,31 @@ pub fn peg_inserted(peg: &Pose2, slot: &Pose2) -> bool {
 }
 
 /// Whether a slot-frame point lies in the wall solid (outside the channel).
+/// Reach of the slot's chamfered entrance beyond the channel, each side (m).
+pub const CHAMFER_REACH: f32 = 0.025;
+/// Largest heading error (rad) the chamfered entrance straightens.
+pub const CHAMFER_ANGLE: f32 = 0.15;
+
+/// The chamfered entrance and the compliant wrist (a remote-centre-compliance device, the
+/// standard industrial aid for peg-in-hole): a held peg that would hit the wall with its head
+/// at the entrance (from 2 cm before it to the channel's end), within [`CHAMFER_REACH`] of the
+/// channel axis and [`CHAMFER_ANGLE`] of the insertion direction, is guided onto the axis
+/// (the peg slides in the fingers) instead of being stopped. Returns the guided pose if it is
+/// free of the wall, else `None` (the wall blocks the move).
+pub fn chamfer_guide(peg: &Pose2, slot: &Pose2) -> Option<Pose2> {
+    let (d, v, e) = peg_in_slot_frame(peg, slot);
+    if !(-0.02..=SLOT_DEPTH).contains(&d)
+        || v.abs() > SLOT_WIDTH * 0.5 + CHAMFER_REACH
+        || e.abs() > CHAMFER_ANGLE
+    {
+        return None;
+    }
+    // Keep the head's depth; put it on the axis with the slot's heading.
+    let head = slot.to_world(Vec2::new(d, 0.0));
+    let guided = Pose2::at(head - slot.dir() * (PEG_LEN * 0.5), slot.theta);
+    (!peg_hits_wall(&guided, slot)).then_some(guided)
+}
+
 fn in_wall(p: Vec2) -> bool {
     let in_block = p.x > 0.0 && p.x < WALL_THICK && p.y.abs() < WALL_HALF;
     let in_channel = p.x < SLOT_DEPTH && p.y.abs() < SLOT_WIDTH * 0.5;
@@ -132,6 +157,32 @@ mod tests {
         let deep = aligned.offset(0.0, 0.06, 0.0);
         assert!(peg_inserted(&deep, &slot) && !peg_hits_wall(&deep, &slot));
         assert!(!peg_inserted(&aligned, &slot));
+    }
+
+    #[test]
+    fn chamfer_guides_small_errors_only() {
+        let slot = Pose2::new(0.1, 0.8, std::f32::consts::FRAC_PI_2 + 0.1);
+        // Head 1 cm inside the entrance, 1.5 cm off the axis, heading 0.1 rad off: blocked by
+        // the wall, guided onto the axis at the same depth.
+        let at = |d: f32, v: f32, e: f32| {
+            let head = slot.to_world(Vec2::new(d, v));
+            let th = slot.theta + e;
+            Pose2::at(head - Vec2::from_angle(th) * (PEG_LEN * 0.5), th)
+        };
+        let off = at(0.01, 0.015, 0.1);
+        assert!(peg_hits_wall(&off, &slot));
+        let g = chamfer_guide(&off, &slot).expect("within the chamfer's reach");
+        let (d, v, e) = peg_in_slot_frame(&g, &slot);
+        assert!((d - 0.01).abs() < 1e-4 && v.abs() < 1e-4 && e.abs() < 1e-4);
+        assert!(!peg_hits_wall(&g, &slot));
+        // Beyond the reach, beyond the angle, or far from the entrance: blocked.
+        assert!(chamfer_guide(
+            &at(0.01, SLOT_WIDTH * 0.5 + CHAMFER_REACH + 0.005, 0.0),
+            &slot
+        )
+        .is_none());
+        assert!(chamfer_guide(&at(0.01, 0.01, CHAMFER_ANGLE + 0.05), &slot).is_none());
+        assert!(chamfer_guide(&at(-0.05, 0.01, 0.0), &slot).is_none());
     }
 
     #[test]

@@ -2,8 +2,8 @@
 //! wall blocking a held peg, success/failure checks, observations and the top-down camera.
 
 use crate::contact::{
-    peg_grasp_ok, peg_grasp_pose, peg_hits_wall, peg_in_slot_frame, peg_inserted, puck_grasp_ok,
-    GRIP_HOLD,
+    chamfer_guide, peg_grasp_ok, peg_grasp_pose, peg_hits_wall, peg_in_slot_frame, peg_inserted,
+    puck_grasp_ok, GRIP_HOLD,
 };
 use crate::env::{Env, FailureKind, Observation, StepInfo, StepResult, WorldView};
 use crate::error::{Result, SimError};
@@ -226,6 +226,14 @@ impl Env for PlanarEnv {
         // A held peg may not enter the wall: keep the largest collision-free fraction of the move.
         if let (TaskKind::Peg, Some(rel)) = (self.task, self.held) {
             let slot = self.goals[0];
+            let proposed = Self::held_pose(&next.q, &rel);
+            if peg_hits_wall(&proposed, &slot) {
+                if let Some(guided) = chamfer_guide(&proposed, &slot) {
+                    // The chamfer slides the peg in the fingers onto the channel axis.
+                    self.held = Some(tool_pose(&next.q).inverse().compose(&guided));
+                }
+            }
+            let rel = self.held.unwrap_or(rel);
             if peg_hits_wall(&Self::held_pose(&next.q, &rel), &slot) {
                 failures.push(FailureKind::Collision);
                 let mut q_ok = prev.q;

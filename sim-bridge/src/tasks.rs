@@ -59,7 +59,7 @@ impl TaskKind {
     pub fn description(self) -> &'static str {
         match self {
             TaskKind::Peg => {
-                "grasp a randomly placed peg at its tail and insert it head-first into a slot with 6 mm clearance"
+                "grasp a randomly placed peg at its tail and insert it head-first into a slot with 6 mm clearance behind a chamfered entrance"
             }
             TaskKind::Recall => {
                 "carry a puck to the one of 3 zones that lights up for 3 steps only when the puck is grasped"
