@@ -3,7 +3,9 @@
 
 Every module's ``state_dict`` names equal the names in a crosta policy checkpoint (one
 safetensors file, metadata ``format=crosta-policy``, ``format_version=1``, ``config`` and
-``env_spec`` JSON), so a checkpoint trained in Rust loads here with ``strict=True``.
+``env_spec`` JSON), so a checkpoint trained in Rust loads here with ``strict=True``. A
+checkpoint with ``normalizer.{proprio,extero,action}.{mean,std}`` tensors loads as the model
+wrapped in ``Normalized`` (crosta's ``NormalizedPolicy``): raw units in and out.
 
 API::
 
@@ -511,8 +513,65 @@ def build(cfg, spec):
     return ARCHS[cfg["arch"]](cfg, spec)
 
 
+NORMALIZER_PREFIX = "normalizer."
+
+
+class Normalized(nn.Module):
+    """crosta's ``NormalizedPolicy``: inputs (x - mean) / std per feature, the inner model,
+    actions z * std + mean (raw units in and out). Images are not normalized."""
+
+    def __init__(self, inner, stats):
+        super().__init__()
+        self.inner = inner
+        self.cfg, self.spec = inner.cfg, inner.spec
+        for name, t in stats.items():  # "proprio.mean" -> buffer "proprio_mean"
+            self.register_buffer(name.replace(".", "_"), t.float(), persistent=False)
+
+    def _inputs(self, proprio, extero):
+        p = (proprio - self.proprio_mean) / self.proprio_std
+        e = None if extero is None else (extero - self.extero_mean) / self.extero_std
+        return p, e
+
+    def normalize_action(self, a):
+        return (a - self.action_mean) / self.action_std
+
+    def _out(self, z):
+        return z * self.action_std + self.action_mean
+
+    def forward_sequence(self, proprio, extero, rgb, present):
+        p, e = self._inputs(proprio, extero)
+        return self._out(self.inner.forward_sequence(p, e, rgb, present))
+
+    def new_cache(self, b):
+        return self.inner.new_cache(b)
+
+    def step(self, cache, proprio, extero, rgb, present):
+        p, e = self._inputs(proprio, extero)
+        return self._out(self.inner.step(cache, p, e, rgb, present))
+
+
+def _split_normalizer(tensors, spec, path):
+    """Removes the ``normalizer.*`` tensors from ``tensors``; returns them keyed by
+    ``part.stat`` (empty when the checkpoint has none), checked like crosta does."""
+    stats = {k[len(NORMALIZER_PREFIX) :]: tensors.pop(k) for k in list(tensors) if k.startswith(NORMALIZER_PREFIX)}
+    if not stats:
+        return stats
+    dims = {"proprio": spec["proprio_dim"], "action": spec["action_dim"]}
+    if spec["extero_dim"] > 0:
+        dims["extero"] = spec["extero_dim"]
+    want = {f"{p}.{s}" for p in dims for s in ("mean", "std")}
+    if set(stats) != want:
+        raise ValueError(f"{path}: normalizer tensors {sorted(stats)}, expected {sorted(want)}")
+    for k, t in stats.items():
+        n = dims[k.split(".")[0]]
+        if tuple(t.shape) != (n,) or not torch.isfinite(t).all() or (k.endswith(".std") and (t <= 0).any()):
+            raise ValueError(f"{path}: tensor '{NORMALIZER_PREFIX}{k}' must be {n} finite values (std > 0)")
+    return stats
+
+
 def load(path):
-    """A crosta policy checkpoint as a PyTorch module (strict state_dict load, eval mode)."""
+    """A crosta policy checkpoint as a PyTorch module (strict state_dict load, eval mode),
+    wrapped in ``Normalized`` when the checkpoint stores ``normalizer.*`` statistics."""
     from safetensors import safe_open
     from safetensors.torch import load_file
 
@@ -522,8 +581,13 @@ def load(path):
         raise ValueError(f"{path}: metadata format is {meta.get('format')!r}, expected 'crosta-policy'")
     if meta.get("format_version") != "1":
         raise ValueError(f"{path}: format_version {meta.get('format_version')!r}, this twin reads '1'")
-    model = build(json.loads(meta["config"]), json.loads(meta["env_spec"]))
-    model.load_state_dict(load_file(path), strict=True)
+    spec = json.loads(meta["env_spec"])
+    model = build(json.loads(meta["config"]), spec)
+    tensors = load_file(path)
+    stats = _split_normalizer(tensors, spec, path)
+    model.load_state_dict(tensors, strict=True)
+    if stats:
+        model = Normalized(model, stats)
     return model.eval()
 
 
@@ -699,8 +763,12 @@ def cmd_bench_train(args):
     def step():
         opt.zero_grad(set_to_none=True)
         pred = model.forward_sequence(p, e, rgb, present)
+        if isinstance(model, Normalized):  # crosta's loss is in normalized action units
+            pred, tgt = model.normalize_action(pred), model.normalize_action(y)
+        else:
+            tgt = y
         # crosta's mse_masked: squared error summed over supervised rows / (A * rows).
-        loss = ((pred - y) ** 2 * w).sum() / denom
+        loss = ((pred - tgt) ** 2 * w).sum() / denom
         if not first:
             first.append(float(loss.detach()))
         loss.backward()

@@ -2,7 +2,8 @@
 //! checkpoint saved here loads strictly in PyTorch and gives the same actions (≤ 1e-4 abs) as
 //! `forward_sequence` (T = k+1 and T > k+1), the twin's cached stepper equals the sequence
 //! (per-layer sliding windows), its window stepper equals Rust's `StepMode::Exact`; a policy
-//! trained a few AdamW steps in Rust gives the same actions in PyTorch.
+//! trained a few AdamW steps in Rust gives the same actions in PyTorch; checkpoints with
+//! normalizer statistics give the same raw-unit actions too.
 //!
 //! Skips (prints a note, passes) when the venv python or torch/safetensors is missing.
 
@@ -10,6 +11,7 @@ use crosta_autograd::{Graph, Optimizer, SafeFile, SafeWriter};
 use crosta_core::rng::{normal_tensor, Rng};
 use crosta_core::{CameraSpec, EnvSpec, Tensor, TensorU8};
 use crosta_models::{build_policy, load_policy, save_policy, Arch, ModelConfig, Policy};
+use crosta_models::{Affine, NormalizedPolicy, Normalizer};
 use crosta_models::{SeqBatch, StepMode, StepObs};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -194,10 +196,37 @@ fn check(what: &str, got: &Tensor, want: &Tensor) -> f32 {
     d
 }
 
+/// A normalizer far from the identity (means in ±2, stds 0.3..2) fitting `spec`.
+fn test_normalizer(spec: &EnvSpec, seed: u64) -> Normalizer {
+    let mut rng = Rng::new(seed);
+    let mut affine = |n: usize| Affine {
+        mean: (0..n).map(|_| rng.uniform_range(-2.0, 2.0)).collect(),
+        std: (0..n).map(|_| rng.uniform_range(0.3, 2.0)).collect(),
+    };
+    Normalizer {
+        proprio: affine(spec.proprio_dim),
+        extero: (spec.extero_dim > 0).then(|| affine(spec.extero_dim)),
+        action: affine(spec.action_dim),
+    }
+}
+
 /// Every check for one (arch, spec): T = k+1 and T = k+4 sequences, twin stepper modes.
-fn compare_arch(py: &Path, dir: &Path, cfg: &ModelConfig, spec: &EnvSpec, seed: u64) {
-    let policy = build_policy(cfg, spec, seed).expect("build");
-    let name = format!("{}-{}cam", cfg.arch.name(), spec.cameras.len());
+/// `normalize`: the policy is wrapped in a [`NormalizedPolicy`] (checkpoint with statistics).
+fn compare_arch(
+    py: &Path,
+    dir: &Path,
+    cfg: &ModelConfig,
+    spec: &EnvSpec,
+    seed: u64,
+    normalize: bool,
+) {
+    let mut policy = build_policy(cfg, spec, seed).expect("build");
+    if normalize {
+        let n = test_normalizer(spec, seed + 1);
+        policy = Box::new(NormalizedPolicy::new(policy, n).expect("normalizer fits"));
+    }
+    let norm = if normalize { "-norm" } else { "" };
+    let name = format!("{}-{}cam{norm}", cfg.arch.name(), spec.cameras.len());
     let ckpt = dir.join(format!("{name}.safetensors"));
     save_policy(&ckpt, policy.as_ref(), &BTreeMap::new()).expect("save");
     let k = cfg.history;
@@ -240,7 +269,14 @@ fn twin_matches_every_arch() {
     let dir = tempfile::tempdir().unwrap();
     let state = spec(&[]);
     for (i, arch) in Arch::ALL.into_iter().enumerate() {
-        compare_arch(&py, dir.path(), &tiny(arch, 3), &state, 100 + i as u64);
+        compare_arch(
+            &py,
+            dir.path(),
+            &tiny(arch, 3),
+            &state,
+            100 + i as u64,
+            false,
+        );
     }
 }
 
@@ -252,10 +288,35 @@ fn twin_matches_sta_with_cameras_and_long_history() {
     let dir = tempfile::tempdir().unwrap();
     // A 16×16 camera (2 convs) and a 4×4 one (no conv: proj from RGB).
     let cams = spec(&[("front", 16), ("wrist", 4)]);
-    compare_arch(&py, dir.path(), &tiny(Arch::Sta, 2), &cams, 7);
-    compare_arch(&py, dir.path(), &tiny(Arch::Xattn, 2), &cams, 8);
+    compare_arch(&py, dir.path(), &tiny(Arch::Sta, 2), &cams, 7, false);
+    compare_arch(&py, dir.path(), &tiny(Arch::Xattn, 2), &cams, 8, false);
     // k = 15 (the paper's history) on state observations.
-    compare_arch(&py, dir.path(), &tiny(Arch::Sta, 15), &spec(&[]), 9);
+    compare_arch(&py, dir.path(), &tiny(Arch::Sta, 15), &spec(&[]), 9, false);
+}
+
+#[test]
+fn twin_matches_normalized_checkpoints() {
+    let Some(py) = torch_python() else {
+        return skip_note("twin_matches_normalized_checkpoints");
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let state = spec(&[]);
+    for (i, arch) in [Arch::Sta, Arch::Xattn, Arch::Sa, Arch::Tcn, Arch::Lstm]
+        .into_iter()
+        .enumerate()
+    {
+        compare_arch(
+            &py,
+            dir.path(),
+            &tiny(arch, 3),
+            &state,
+            300 + i as u64,
+            true,
+        );
+    }
+    // cameras (not normalized) next to a normalized extero part
+    let cams = spec(&[("front", 16)]);
+    compare_arch(&py, dir.path(), &tiny(Arch::Sta, 2), &cams, 310, true);
 }
 
 #[test]

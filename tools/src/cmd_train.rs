@@ -79,6 +79,10 @@ pub struct TrainArgs {
     /// No progress line on stderr.
     #[arg(long)]
     pub quiet: bool,
+    /// Train on raw observations and actions (by default each proprio / extero feature and
+    /// action dimension is normalized by the dataset's mean and std, stored in the checkpoint).
+    #[arg(long)]
+    pub no_normalize: bool,
 }
 
 impl TrainArgs {
@@ -107,6 +111,7 @@ impl TrainArgs {
         f(self.val_every.is_some(), "--val-every");
         f(self.log_every.is_some(), "--log-every");
         f(self.window_len.is_some(), "--window-len");
+        f(self.no_normalize, "--no-normalize");
         v
     }
 
@@ -145,6 +150,9 @@ impl TrainArgs {
         }
         if self.quiet {
             c.progress = false;
+        }
+        if self.no_normalize {
+            c.normalize = false;
         }
         c.validate()?;
         Ok(c)
@@ -191,6 +199,13 @@ pub fn run_with_validation(
         let policy = build_policy(&mcfg, ds.spec(), cfg.seed)?;
         Trainer::new(policy, &ds, cfg, &args.out)?
     };
+    if trainer.policy().normalizer().is_some() {
+        println!(
+            "normalizing proprio, extero and actions per feature (mean/std of the dataset, stored in the checkpoint; --no-normalize turns it off)"
+        );
+    } else {
+        println!("not normalizing: the policy sees raw observations and actions");
+    }
     let summary = trainer.run(val)?;
     let json = serde_json::json!({
         "steps": summary.steps,
