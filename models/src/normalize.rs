@@ -381,7 +381,11 @@ impl StatsBuilder {
         let extero = self
             .extero
             .as_ref()
-            .map(|e| e.finish(OBS_STD_FLOOR).expect("extero rows = proprio rows"));
+            .map(|e| {
+                e.finish(OBS_STD_FLOOR)
+                    .ok_or_else(|| bad("it has no exteroceptive rows".into()))
+            })
+            .transpose()?;
         let n = Normalizer {
             proprio,
             extero,
