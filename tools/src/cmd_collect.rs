@@ -5,7 +5,7 @@
 use anyhow::{bail, Context, Result};
 use crosta_sim::collect_dataset::{collect_to_dataset, CollectOptions};
 use crosta_sim::PerturbConfig;
-use std::io::Write;
+use crosta_ui::progress::Progress;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -145,26 +145,19 @@ pub fn run(a: Args) -> Result<()> {
         bail!("--max-steps: expected at least 1");
     }
     let t0 = Instant::now();
-    let mut first: Option<usize> = None;
-    let mut last_print = 0.0f64;
+    // Created at the first report, which says how many episodes a resumed run already has.
+    let mut shown: Option<Progress> = None;
+    let label = format!("collect {}", a.env);
     let mut progress = |done: usize, total: usize| {
-        let start = *first.get_or_insert(done);
-        let now = t0.elapsed().as_secs_f64();
-        if done < total && done > start && now - last_print < 0.25 {
-            return;
-        }
-        last_print = now;
-        let secs = t0.elapsed().as_secs_f64().max(1e-9);
-        let rate = (done - start) as f64 / secs;
-        eprint!(
-            "\rcollect {}: {done}/{total} episodes ({rate:.1} ep/s)   ",
-            a.env
-        );
-        let _ = std::io::stderr().flush();
+        let p = shown
+            .get_or_insert_with(|| Progress::new(&label, total as u64).resumed_at(done as u64));
+        p.set(done as u64);
     };
     let stats = collect_to_dataset(&a.env, &opts, &a.out, &mut progress)
         .with_context(|| format!("collecting into {}", a.out.display()))?;
-    eprintln!();
+    if let Some(p) = &mut shown {
+        p.finish("");
+    }
     println!("{:<27}{}", "dataset", a.out.display());
     println!("{:<27}{:.1}", "seconds", t0.elapsed().as_secs_f64());
     println!("{stats}");

@@ -9,6 +9,8 @@ use std::time::{Duration, Instant};
 
 /// Least time between two plain lines.
 pub const LINE_INTERVAL: Duration = Duration::from_secs(5);
+/// Plain lines show a rate and ETA only once this much time has passed.
+pub const MIN_RATE_TIME: Duration = Duration::from_secs(1);
 
 /// Where the progress goes.
 enum Sink {
@@ -116,7 +118,7 @@ impl Progress {
             Sink::Bar(bar) => bar.set_position(done),
             Sink::Lines { every, last, .. } => {
                 if last.is_none_or(|t| t.elapsed() >= *every) {
-                    self.write_line("");
+                    self.write_line();
                 }
             }
         }
@@ -155,13 +157,13 @@ impl Progress {
         match &self.sink {
             Sink::Hidden => {}
             Sink::Bar(bar) => bar.finish_with_message(self.message.clone()),
-            Sink::Lines { .. } => self.write_line(" done"),
+            Sink::Lines { .. } => self.write_line(),
         }
     }
 
-    /// The plain line: `label: done/total (pct%), rate/s, ETA, message`.
-    fn write_line(&mut self, suffix: &str) {
-        let line = self.plain_line(suffix);
+    /// Writes the plain line and notes when.
+    fn write_line(&mut self) {
+        let line = self.plain_line();
         if let Sink::Lines { out, last, .. } = &mut self.sink {
             let _ = writeln!(out, "{line}");
             let _ = out.flush();
@@ -169,22 +171,24 @@ impl Progress {
         }
     }
 
-    fn plain_line(&self, suffix: &str) -> String {
+    /// `label: done/total (pct%), rate/s, ETA, elapsed, message`; rate and ETA only after
+    /// [`MIN_RATE_TIME`] (a rate over a few milliseconds means nothing).
+    fn plain_line(&self) -> String {
+        let secs = self.start.elapsed().as_secs_f64();
         let rate = self.rate();
-        let mut s = format!("{}{suffix}: {}", self.label, self.done);
+        let mut s = format!("{}: {}", self.label, self.done);
         if self.total > 0 {
             let pct = 100.0 * self.done as f64 / self.total as f64;
             s.push_str(&format!("/{} ({pct:.0}%)", self.total));
         }
-        s.push_str(&format!(", {} /s", fmt_rate(rate)));
-        if self.total > 0 && self.done < self.total && rate > 0.0 {
-            let left = (self.total - self.done) as f64 / rate;
-            s.push_str(&format!(", ETA {}", fmt_secs(left)));
+        if secs >= MIN_RATE_TIME.as_secs_f64() {
+            s.push_str(&format!(", {} /s", fmt_rate(rate)));
+            if self.total > 0 && self.done < self.total && rate > 0.0 {
+                let left = (self.total - self.done) as f64 / rate;
+                s.push_str(&format!(", ETA {}", fmt_secs(left)));
+            }
         }
-        s.push_str(&format!(
-            ", {} elapsed",
-            fmt_secs(self.start.elapsed().as_secs_f64())
-        ));
+        s.push_str(&format!(", {} elapsed", fmt_secs(secs)));
         if !self.message.is_empty() {
             s.push_str(&format!(", {}", self.message));
         }
@@ -283,7 +287,7 @@ mod tests {
         assert!(lines[0].starts_with("collect: 1/10 (10%)"), "{}", lines[0]);
         assert_eq!(lines[1], "a note");
         assert!(
-            lines[2].starts_with("collect done: 10/10 (100%)"),
+            lines[2].starts_with("collect: 10/10 (100%)"),
             "{}",
             lines[2]
         );
@@ -301,6 +305,8 @@ mod tests {
         assert_eq!(lines.len(), 3, "{lines:?}");
         assert!(lines[1].starts_with("steps: 2, "), "{}", lines[1]);
         assert!(!lines[1].contains('%') && !lines[1].contains("ETA"));
+        // Well under MIN_RATE_TIME: no rate yet.
+        assert!(!lines[1].contains("/s"), "{}", lines[1]);
         assert!(lines[2].ends_with(", ok"), "{}", lines[2]);
     }
 

@@ -1,11 +1,11 @@
 //! Training output: `metrics.jsonl` (one JSON object per logged step, truncated back to the
-//! checkpoint on resume) and the stderr progress line (\r-redrawn on a terminal, else lines).
+//! checkpoint on resume) and the training progress on stderr (through crosta-ui).
 
 use crate::error::{io_err, Result};
 use serde::{Deserialize, Serialize};
-use std::io::{IsTerminal, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 /// File name of the metrics log inside a run directory.
 pub const METRICS_FILE: &str = "metrics.jsonl";
@@ -84,26 +84,24 @@ pub fn read_metrics(path: &Path) -> Result<Vec<MetricsRecord>> {
         .collect())
 }
 
-/// The stderr progress line: step/total, loss, it/s, ETA.
+/// The trainer's progress on stderr (crosta-ui's bar on a terminal, plain lines in logs):
+/// `train step/total` with rate, ETA and the loss.
 pub struct Progress {
     enabled: bool,
-    tty: bool,
-    last: Option<Instant>,
     start: Instant,
     start_step: usize,
-    drawn: bool,
+    /// Created at the first update, when the total is known.
+    shown: Option<crosta_ui::progress::Progress>,
 }
 
 impl Progress {
-    /// A progress line (silent when `enabled` is false) for a session starting at `step`.
+    /// A progress display (silent when `enabled` is false) for a session starting at `step`.
     pub fn new(enabled: bool, step: usize) -> Progress {
         Progress {
             enabled,
-            tty: std::io::stderr().is_terminal(),
-            last: None,
             start: Instant::now(),
             start_step: step,
-            drawn: false,
+            shown: None,
         }
     }
 
@@ -111,60 +109,29 @@ impl Progress {
     pub fn rate(&self, step: usize) -> f64 {
         let dt = self.start.elapsed().as_secs_f64();
         if dt > 0.0 {
-            (step - self.start_step) as f64 / dt
+            step.saturating_sub(self.start_step) as f64 / dt
         } else {
             0.0
         }
     }
 
-    /// Reports step `step` of `total`; rate-limited (4 Hz on a terminal, every 10 s else).
-    pub fn update(&mut self, step: usize, total: usize, loss: f32, force: bool) {
+    /// Reports step `step` of `total` with the step's loss (display rate-limited by crosta-ui).
+    pub fn update(&mut self, step: usize, total: usize, loss: f32) {
         if !self.enabled {
             return;
         }
-        let every = if self.tty {
-            Duration::from_millis(250)
-        } else {
-            Duration::from_secs(10)
-        };
-        if !force && self.last.is_some_and(|t| t.elapsed() < every) {
-            return;
-        }
-        self.last = Some(Instant::now());
-        let rate = self.rate(step);
-        let eta = if rate > 0.0 {
-            fmt_secs(total.saturating_sub(step) as f64 / rate)
-        } else {
-            "?".into()
-        };
-        let msg = format!("train {step}/{total}  loss {loss:.5}  {rate:.2} it/s  ETA {eta}");
-        let mut err = std::io::stderr().lock();
-        if self.tty {
-            let _ = write!(err, "\r\x1b[2K{msg}");
-            self.drawn = true;
-        } else {
-            let _ = writeln!(err, "{msg}");
-        }
-        let _ = err.flush();
+        let start = self.start_step as u64;
+        let shown = self.shown.get_or_insert_with(|| {
+            crosta_ui::progress::Progress::new("train", total as u64).resumed_at(start)
+        });
+        shown.set_message(format!("loss {loss:.5}"));
+        shown.set(step as u64);
     }
 
-    /// Ends the redrawn line (a newline on a terminal).
+    /// Ends the display with a final report.
     pub fn finish(&mut self) {
-        if self.enabled && self.tty && self.drawn {
-            eprintln!();
-            self.drawn = false;
+        if let Some(p) = &mut self.shown {
+            p.finish("");
         }
-    }
-}
-
-/// `1h02m`, `3m05s`, `12s`.
-fn fmt_secs(s: f64) -> String {
-    let s = s.max(0.0).round() as u64;
-    if s >= 3600 {
-        format!("{}h{:02}m", s / 3600, (s % 3600) / 60)
-    } else if s >= 60 {
-        format!("{}m{:02}s", s / 60, s % 60)
-    } else {
-        format!("{s}s")
     }
 }

@@ -384,7 +384,7 @@ impl<'d> Trainer<'d> {
             if every(step, self.cfg.ckpt_every) || step == end {
                 self.save_last()?;
             }
-            progress.update(step, self.cfg.steps, stats.loss, step == end);
+            progress.update(step, self.cfg.steps, stats.loss);
         }
         progress.finish();
         if self.state.step > start_step || !self.loss_curve.is_empty() {

@@ -12,6 +12,13 @@ pub(super) fn check(c: &LineChart) -> Result<(), String> {
     if c.series.iter().all(|s| s.points.is_empty()) {
         return Err("no points to plot".into());
     }
+    if let Some((lo, hi)) = c.y_range {
+        if !(lo.is_finite() && hi.is_finite() && lo < hi && (!c.log_y || lo > 0.0)) {
+            return Err(format!(
+                "y range {lo}..{hi} is not an increasing finite range (> 0 on a log scale)"
+            ));
+        }
+    }
     for s in &c.series {
         for &(x, y, e) in &s.points {
             if !x.is_finite() || !y.is_finite() || e.is_some_and(|e| !(e.is_finite() && e >= 0.0)) {
@@ -71,17 +78,20 @@ pub(super) fn draw(area: &Area, c: &LineChart) -> DrawResult {
     } else {
         x0 - 0.5..x1 + 0.5
     };
-    let ys = widen(y0, y1, c.log_y);
+    let ys = match c.y_range {
+        Some((lo, hi)) => lo..hi,
+        None => widen(y0, y1, c.log_y),
+    };
     if c.log_y {
-        draw_in(&plot, c, xs, LogAxis::new(ys.clone()), ys.start)
+        draw_in(&plot, c, xs, LogAxis::new(ys.clone()), ys)
     } else {
-        draw_in(&plot, c, xs, ys.clone(), ys.start)
+        draw_in(&plot, c, xs, ys.clone(), ys)
     }
 }
 
-/// Draws the chart on a linear x axis `xs` and a y axis `ys` (linear or log); `y_floor` is
-/// the axis minimum (error bars are cut there).
-fn draw_in<Y>(plot: &Area, c: &LineChart, xs: Range<f64>, ys: Y, y_floor: f64) -> DrawResult
+/// Draws the chart on a linear x axis `xs` and a y axis `ys` (linear or log) spanning
+/// `y_span` (points and error bars outside are cut at its ends).
+fn draw_in<Y>(plot: &Area, c: &LineChart, xs: Range<f64>, ys: Y, y_span: Range<f64>) -> DrawResult
 where
     Y: AsRangedCoord<Value = f64>,
     Y::CoordDescType: ValueFormatter<f64>,
@@ -109,16 +119,20 @@ where
         .draw()?;
     for (i, s) in c.series.iter().enumerate() {
         let col = colour(i);
-        let pts = sorted(s);
+        let clip = |y: f64| y.clamp(y_span.start, y_span.end);
+        let pts: Vec<_> = (sorted(s).into_iter())
+            .map(|(x, y, e)| (x, clip(y), e.map(|e| (clip(y - e), clip(y + e)))))
+            .collect();
         chart.draw_series(LineSeries::new(
             pts.iter().map(|p| (p.0, p.1)),
             col.stroke_width(2),
         ))?;
         chart.draw_series(pts.iter().map(|p| Circle::new((p.0, p.1), 3, col.filled())))?;
         let cap = x_span * 0.006;
-        for &(x, y, e) in pts.iter().filter(|p| p.2.is_some_and(|e| e > 0.0)) {
-            let e = e.unwrap_or(0.0);
-            let (lo, hi) = ((y - e).max(y_floor), y + e);
+        for &(x, _, bar) in &pts {
+            let Some((lo, hi)) = bar.filter(|(lo, hi)| hi > lo) else {
+                continue;
+            };
             chart.draw_series([
                 PathElement::new(vec![(x, lo), (x, hi)], col.stroke_width(1)),
                 PathElement::new(vec![(x - cap, lo), (x + cap, lo)], col.stroke_width(1)),

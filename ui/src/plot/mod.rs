@@ -69,7 +69,8 @@ pub struct BarChart {
     pub groups: Vec<BarGroup>,
 }
 
-/// A line chart panel; `log_y` draws y on a log scale (all y must then be > 0).
+/// A line chart panel; `log_y` draws y on a log scale (all y must then be > 0); `y_range`
+/// fixes the y axis (e.g. 0..1 for rates; default: the data's range, padded).
 #[derive(Clone, Debug, PartialEq)]
 pub struct LineChart {
     pub title: String,
@@ -77,6 +78,7 @@ pub struct LineChart {
     pub y_label: String,
     pub series: Vec<Series>,
     pub log_y: bool,
+    pub y_range: Option<(f64, f64)>,
 }
 
 /// A heatmap panel of `values[row][col]` (row 0 at the top) with a colour bar. Empty
@@ -135,6 +137,7 @@ pub fn line_chart(
         y_label: y_label.into(),
         series: series.to_vec(),
         log_y,
+        y_range: None,
     });
     figure(path, "", CHART_SIZE, &[1.0], std::slice::from_ref(&panel))
 }
