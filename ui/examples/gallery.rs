@@ -74,12 +74,15 @@ fn main() -> Result<(), PlotError> {
         .collect();
     let map = Heatmap {
         title: "State-transition attention".into(),
-        x_label: "window token (oldest first)".into(),
+        x_label: "window step (4 tokens each, oldest first)".into(),
         y_label: "current token".into(),
         values,
         row_labels: (0..4).map(|i| format!("s{i}")).collect(),
         col_labels: (0..40)
-            .map(|i| format!("t-{}:{}", 9 - i / 4, i % 4))
+            .map(|i| match i % 4 {
+                0 => format!("{}", 20 + i / 4),
+                _ => String::new(),
+            })
             .collect(),
         range: None,
     };
@@ -87,13 +90,14 @@ fn main() -> Result<(), PlotError> {
     let heads = BarChart {
         title: "per-head sum".into(),
         y_label: "weight".into(),
+        y_min: -1.0,
         y_max: 4.0,
         groups: (0..4)
             .map(|h| BarGroup {
                 label: format!("h{h}"),
                 bars: vec![Bar {
                     label: String::new(),
-                    mean: 1.0 + h as f64 * 0.5,
+                    mean: h as f64 * 1.2 - 0.8,
                     err: None,
                     points: vec![],
                 }],

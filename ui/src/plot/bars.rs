@@ -13,8 +13,11 @@ pub(super) fn check(c: &BarChart) -> Result<(), String> {
     if c.groups.iter().all(|g| g.bars.is_empty()) {
         return Err("no bars to plot".into());
     }
-    if !(c.y_max.is_finite() && c.y_max > 0.0) {
-        return Err(format!("y_max must be a positive number, got {}", c.y_max));
+    if !(c.y_max.is_finite() && c.y_min.is_finite() && c.y_min < c.y_max) {
+        return Err(format!(
+            "y_max must be a number above y_min, got y_min {} and y_max {}",
+            c.y_min, c.y_max
+        ));
     }
     for g in &c.groups {
         for b in &g.bars {
@@ -56,7 +59,7 @@ pub(super) fn draw(area: &Area, c: &BarChart) -> DrawResult {
         .margin(8)
         .x_label_area_size(style::X_LABEL_AREA)
         .y_label_area_size(style::Y_LABEL_AREA)
-        .build_cartesian_2d(CategoryAxis::new(n, 1), 0.0..c.y_max)?;
+        .build_cartesian_2d(CategoryAxis::every(n), c.y_min..c.y_max)?;
     let group_label = |v: &f64| c.groups[CategoryAxis::index(*v, n)].label.clone();
     chart
         .configure_mesh()
@@ -70,7 +73,14 @@ pub(super) fn draw(area: &Area, c: &BarChart) -> DrawResult {
         .light_line_style(RGBColor(240, 240, 240))
         .bold_line_style(RGBColor(215, 215, 215))
         .draw()?;
-    let clamp = |v: f64| v.clamp(0.0, c.y_max);
+    let clamp = |v: f64| v.clamp(c.y_min, c.y_max);
+    if c.y_min < 0.0 && c.y_max > 0.0 {
+        let n = n as f64;
+        chart.draw_series(std::iter::once(PathElement::new(
+            vec![(0.0, 0.0), (n, 0.0)],
+            BLACK,
+        )))?;
+    }
     for (gi, g) in c.groups.iter().enumerate() {
         let width = GROUP_FILL / g.bars.len().max(1) as f64;
         for (bi, b) in g.bars.iter().enumerate() {
@@ -78,7 +88,7 @@ pub(super) fn draw(area: &Area, c: &BarChart) -> DrawResult {
             let x0 = gi as f64 + (1.0 - GROUP_FILL) / 2.0 + bi as f64 * width;
             let (x1, xc) = (x0 + width * 0.92, x0 + width * 0.46);
             chart.draw_series(std::iter::once(Rectangle::new(
-                [(x0, 0.0), (x1, clamp(b.mean))],
+                [(x0, clamp(0.0)), (x1, clamp(b.mean))],
                 colour(li).filled(),
             )))?;
             if let Some(e) = b.err {

@@ -78,22 +78,32 @@ pub(super) fn draw(area: &Area, h: &Heatmap) -> DrawResult {
     let (plot, bar) = area.split_horizontally(total.0.saturating_sub(COLOUR_BAR));
     let y_area = style::Y_LABEL_AREA.max(widest_tick(area, &row_labels) + 36);
     let (pw, ph) = plot.dim_in_pixel();
+    // Ticks at the labelled columns (all when labelled by index), thinned so labels never
+    // overlap; rows count from the top (row r is drawn at y in [rows-1-r, rows-r]).
+    let labelled =
+        |l: &[String]| -> Vec<usize> { (0..l.len()).filter(|&i| !l[i].is_empty()).collect() };
+    let (cols_ticked, rows_ticked) = (labelled(&col_labels), labelled(&row_labels));
     let col_stride = label_stride(
-        cols,
+        cols_ticked.len(),
         widest_tick(area, &col_labels),
         pw.saturating_sub(y_area),
     );
-    let row_stride = label_stride(rows, 16, ph.saturating_sub(style::X_LABEL_AREA + 40));
-    // Row r is drawn at y in [rows-1-r, rows-r], so row 0 is on top.
+    let row_stride = label_stride(
+        rows_ticked.len(),
+        16,
+        ph.saturating_sub(style::X_LABEL_AREA + 40),
+    );
+    let x_axis = CategoryAxis::with_ticks(cols, cols_ticked.into_iter().step_by(col_stride));
+    let y_axis = CategoryAxis::with_ticks(
+        rows,
+        (rows_ticked.into_iter().step_by(row_stride)).map(|r| rows - 1 - r),
+    );
     let mut chart = ChartBuilder::on(&plot)
         .caption(&h.title, style::title_font())
         .margin(8)
         .x_label_area_size(style::X_LABEL_AREA)
         .y_label_area_size(y_area)
-        .build_cartesian_2d(
-            CategoryAxis::new(cols, col_stride),
-            CategoryAxis::new(rows, row_stride),
-        )?;
+        .build_cartesian_2d(x_axis, y_axis)?;
     let col_name = |v: &f64| col_labels[CategoryAxis::index(*v, cols)].clone();
     let row_name = |v: &f64| row_labels[rows - 1 - CategoryAxis::index(*v, rows)].clone();
     chart

@@ -60,11 +60,13 @@ pub struct Series {
     pub points: Vec<(f64, f64, Option<f64>)>,
 }
 
-/// A grouped bar chart panel; y axis over [0, y_max].
+/// A grouped bar chart panel; y axis over [y_min, y_max] (y_min < 0 for signed values),
+/// bars drawn from 0.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BarChart {
     pub title: String,
     pub y_label: String,
+    pub y_min: f64,
     pub y_max: f64,
     pub groups: Vec<BarGroup>,
 }
@@ -82,8 +84,8 @@ pub struct LineChart {
 }
 
 /// A heatmap panel of `values[row][col]` (row 0 at the top) with a colour bar. Empty
-/// `row_labels` / `col_labels` label rows / columns by index; `range` fixes the colour scale
-/// (default: min..max of the values).
+/// `row_labels` / `col_labels` label rows / columns by index; within given labels an empty
+/// one gets no tick. `range` fixes the colour scale (default: min..max of the values).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Heatmap {
     pub title: String,
@@ -115,6 +117,7 @@ pub fn grouped_bars(
     let panel = Panel::Bars(BarChart {
         title: title.into(),
         y_label: y_label.into(),
+        y_min: 0.0,
         y_max,
         groups: groups.to_vec(),
     });

@@ -124,12 +124,14 @@ pub(crate) struct CategoryAxis {
 }
 
 impl CategoryAxis {
-    /// Categories `0..n`, a tick at the centre of every `stride`-th one.
-    pub(crate) fn new(n: usize, stride: usize) -> CategoryAxis {
-        let ticks = (0..n)
-            .step_by(stride.max(1))
-            .map(|i| i as f64 + 0.5)
-            .collect();
+    /// Categories `0..n`, a tick at the centre of each one.
+    pub(crate) fn every(n: usize) -> CategoryAxis {
+        CategoryAxis::with_ticks(n, 0..n)
+    }
+
+    /// Categories `0..n`, ticks at the centres of the `ticked` ones.
+    pub(crate) fn with_ticks(n: usize, ticked: impl IntoIterator<Item = usize>) -> CategoryAxis {
+        let ticks = ticked.into_iter().map(|i| i as f64 + 0.5).collect();
         CategoryAxis { n: n as f64, ticks }
     }
 

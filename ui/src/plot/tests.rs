@@ -173,6 +173,7 @@ fn figure_places_panels_at_the_requested_size() {
     let bars = BarChart {
         title: "heads".into(),
         y_label: "sum".into(),
+        y_min: -1.0,
         y_max: 2.0,
         groups: groups(false),
     };
