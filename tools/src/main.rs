@@ -6,6 +6,7 @@ mod bench_matmul;
 mod bench_policy;
 mod bench_rollout;
 mod bench_train;
+mod cmd_attention_map;
 mod cmd_collect;
 mod cmd_dataset;
 mod cmd_demo;
@@ -48,6 +49,8 @@ enum Cmd {
     Collect(cmd_collect::Args),
     /// Evaluate a policy checkpoint by rollouts.
     Eval(cmd_eval::Args),
+    /// The paper's attention figure: STA state-transition weights along one rolled-out episode.
+    AttentionMap(cmd_attention_map::Args),
     /// Parameter counts per module (one architecture or all six) next to the paper's sizes.
     Inspect(cmd_inspect::Args),
     /// Demonstration datasets.
@@ -91,6 +94,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Collect(a) => cmd_collect::run(a),
         Cmd::Eval(a) => cmd_eval::run(a),
         Cmd::Inspect(a) => cmd_inspect::run(&a),
+        Cmd::AttentionMap(a) => cmd_attention_map::run(a),
     }
 }
 
