@@ -207,15 +207,22 @@ impl Drop for Progress {
     }
 }
 
-/// The terminal bar's layout (with a known total) or counter's (without).
+/// The terminal bar's layout (with a known total) or counter's (without); `{rate}` is the
+/// bar's smoothed rate with 3 significant digits.
 fn bar_style(known_total: bool) -> ProgressStyle {
     let template = if known_total {
-        "{prefix} [{bar:30.cyan/blue}] {pos}/{len} ({percent}%)  {per_sec}  ETA {eta}  {msg}"
+        "{prefix} [{bar:30.cyan/blue}] {pos}/{len} ({percent}%)  {rate}/s  ETA {eta}  {msg}"
     } else {
-        "{spinner} {prefix} {pos}  {per_sec}  {elapsed}  {msg}"
+        "{spinner} {prefix} {pos}  {rate}/s  {elapsed}  {msg}"
     };
     ProgressStyle::with_template(template)
         .expect("the progress template is valid")
+        .with_key(
+            "rate",
+            |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                let _ = w.write_str(&fmt_rate(s.per_sec()));
+            },
+        )
         .progress_chars("=> ")
 }
 
@@ -320,6 +327,15 @@ mod tests {
         let r = p.rate();
         // 5 units in at least 20 ms: at most 250/s, and counted from 90, not 0.
         assert!(r > 0.0 && r <= 250.0, "rate {r}");
+    }
+
+    #[test]
+    fn terminal_templates_parse() {
+        // `bar_style` panics on a template error; both layouts must parse.
+        for known_total in [true, false] {
+            let bar = ProgressBar::hidden();
+            bar.set_style(bar_style(known_total));
+        }
     }
 
     #[test]
