@@ -22,6 +22,13 @@ pub fn curve_panels(loss: &[(f64, f64)], success: &[(f64, f64)]) -> Vec<Panel> {
     };
     let loss = series("", loss, |y| y.is_finite() && y > 0.0);
     let success = series("", success, f64::is_finite);
+    // Both panels over the same steps, so they line up.
+    let steps = (loss.points.iter().chain(&success.points)).map(|p| p.0);
+    let (first, last) = steps.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+        (a.min(x), b.max(x))
+    });
+    let pad = 0.02 * (last - first).max(1.0);
+    let x_range = (first <= last).then_some((first - pad, last + pad));
     let mut panels = Vec::new();
     if !loss.points.is_empty() {
         panels.push(Panel::Lines(LineChart {
@@ -30,6 +37,7 @@ pub fn curve_panels(loss: &[(f64, f64)], success: &[(f64, f64)]) -> Vec<Panel> {
             y_label: "loss (log scale)".into(),
             series: vec![loss],
             log_y: true,
+            x_range,
             y_range: None,
         }));
     }
@@ -40,6 +48,7 @@ pub fn curve_panels(loss: &[(f64, f64)], success: &[(f64, f64)]) -> Vec<Panel> {
             y_label: "success rate".into(),
             series: vec![success],
             log_y: false,
+            x_range,
             y_range: Some((0.0, 1.0)),
         }));
     }

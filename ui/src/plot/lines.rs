@@ -12,6 +12,13 @@ pub(super) fn check(c: &LineChart) -> Result<(), String> {
     if c.series.iter().all(|s| s.points.is_empty()) {
         return Err("no points to plot".into());
     }
+    if let Some((lo, hi)) = c.x_range {
+        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+            return Err(format!(
+                "x range {lo}..{hi} is not an increasing finite range"
+            ));
+        }
+    }
     if let Some((lo, hi)) = c.y_range {
         if !(lo.is_finite() && hi.is_finite() && lo < hi && (!c.log_y || lo > 0.0)) {
             return Err(format!(
@@ -72,11 +79,13 @@ pub(super) fn draw(area: &Area, c: &LineChart) -> DrawResult {
         y0 = y0.min(low);
         y1 = y1.max(y + e);
     }
-    let xs = if x1 > x0 {
-        let pad = 0.02 * (x1 - x0);
-        x0 - pad..x1 + pad
-    } else {
-        x0 - 0.5..x1 + 0.5
+    let xs = match c.x_range {
+        Some((lo, hi)) => lo..hi,
+        None if x1 > x0 => {
+            let pad = 0.02 * (x1 - x0);
+            x0 - pad..x1 + pad
+        }
+        None => x0 - 0.5..x1 + 0.5,
     };
     let ys = match c.y_range {
         Some((lo, hi)) => lo..hi,
@@ -90,7 +99,7 @@ pub(super) fn draw(area: &Area, c: &LineChart) -> DrawResult {
 }
 
 /// Draws the chart on a linear x axis `xs` and a y axis `ys` (linear or log) spanning
-/// `y_span` (points and error bars outside are cut at its ends).
+/// `y_span` (points and error bars outside are cut at its ends; points outside `xs` left out).
 fn draw_in<Y>(plot: &Area, c: &LineChart, xs: Range<f64>, ys: Y, y_span: Range<f64>) -> DrawResult
 where
     Y: AsRangedCoord<Value = f64>,
@@ -103,7 +112,7 @@ where
         .margin_right(20)
         .x_label_area_size(style::X_LABEL_AREA)
         .y_label_area_size(style::Y_LABEL_AREA)
-        .build_cartesian_2d(xs, ys)?;
+        .build_cartesian_2d(xs.clone(), ys)?;
     chart
         .configure_mesh()
         .x_label_formatter(&|v| fmt_tick(*v))
@@ -121,6 +130,7 @@ where
         let col = colour(i);
         let clip = |y: f64| y.clamp(y_span.start, y_span.end);
         let pts: Vec<_> = (sorted(s).into_iter())
+            .filter(|p| p.0 >= xs.start && p.0 <= xs.end)
             .map(|(x, y, e)| (x, clip(y), e.map(|e| (clip(y - e), clip(y + e)))))
             .collect();
         chart.draw_series(LineSeries::new(

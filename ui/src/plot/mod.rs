@@ -71,8 +71,9 @@ pub struct BarChart {
     pub groups: Vec<BarGroup>,
 }
 
-/// A line chart panel; `log_y` draws y on a log scale (all y must then be > 0); `y_range`
-/// fixes the y axis (e.g. 0..1 for rates; default: the data's range, padded).
+/// A line chart panel; `log_y` draws y on a log scale (all y must then be > 0); `x_range` /
+/// `y_range` fix the axes (e.g. 0..1 for rates, or the same steps in stacked panels;
+/// default: the data's range, padded).
 #[derive(Clone, Debug, PartialEq)]
 pub struct LineChart {
     pub title: String,
@@ -80,6 +81,7 @@ pub struct LineChart {
     pub y_label: String,
     pub series: Vec<Series>,
     pub log_y: bool,
+    pub x_range: Option<(f64, f64)>,
     pub y_range: Option<(f64, f64)>,
 }
 
@@ -140,6 +142,7 @@ pub fn line_chart(
         y_label: y_label.into(),
         series: series.to_vec(),
         log_y,
+        x_range: None,
         y_range: None,
     });
     figure(path, "", CHART_SIZE, &[1.0], std::slice::from_ref(&panel))

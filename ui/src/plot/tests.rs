@@ -196,6 +196,20 @@ fn figure_places_panels_at_the_requested_size() {
     }
     let e = figure(&path, "x", (1100, 900), &[2.0, 1.0], &broken).unwrap_err();
     assert!(e.to_string().contains("panel 4: y_max"), "{e}");
+    let backwards = Panel::Lines(LineChart {
+        title: String::new(),
+        x_label: String::new(),
+        y_label: String::new(),
+        series: vec![Series {
+            label: "s".into(),
+            points: vec![(1.0, 1.0, None)],
+        }],
+        log_y: false,
+        x_range: Some((5.0, 1.0)),
+        y_range: None,
+    });
+    let e = figure(&path, "", (800, 600), &[1.0], &[backwards]).unwrap_err();
+    assert!(e.to_string().contains("x range 5..1"), "{e}");
 }
 
 #[test]
