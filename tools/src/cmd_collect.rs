@@ -61,14 +61,14 @@ pub struct Args {
 /// Perturbation window length for ManiSkill tasks when --perturb-steps is not given: the
 /// 3-D arm needs about 10–12 steps to act on a wrong pose (move over, descend, close), so the
 /// embedded tasks' 8..15 would mostly end before the mistake happens.
-const MANISKILL_PERTURB_STEPS: (usize, usize) = (15, 25);
+pub(crate) const MANISKILL_PERTURB_STEPS: (usize, usize) = (15, 25);
 
 /// Default --perturb-prob for the embedded tasks.
-const EMBEDDED_PERTURB_PROB: f64 = 0.5;
+pub(crate) const EMBEDDED_PERTURB_PROB: f64 = 0.5;
 
 /// Default --perturb-prob for ManiSkill tasks: measured recovery-episode fraction at 0.5 was
 /// below the 50% floor (not every perturbed window makes the expert fail), at 0.8 above it.
-const MANISKILL_PERTURB_PROB: f64 = 0.8;
+pub(crate) const MANISKILL_PERTURB_PROB: f64 = 0.8;
 
 /// Parses `A..B` or `A` for flag `flag` into an inclusive (lo, hi) with lo ≤ hi.
 fn parse_range<T: std::str::FromStr + PartialOrd + Copy>(flag: &str, s: &str) -> Result<(T, T)> {

@@ -12,6 +12,7 @@ mod cmd_demo;
 mod cmd_eval;
 mod cmd_inspect;
 mod cmd_train;
+mod experiment;
 mod plot;
 mod pyenv;
 
@@ -55,6 +56,11 @@ enum Cmd {
         #[command(subcommand)]
         what: cmd_dataset::DatasetCmd,
     },
+    /// Resumable studies from a spec file (experiments/*.toml): run, status, report.
+    Experiment {
+        #[command(subcommand)]
+        what: experiment::ExperimentCmd,
+    },
 }
 
 /// `crosta bench …` targets.
@@ -91,6 +97,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Collect(a) => cmd_collect::run(a),
         Cmd::Eval(a) => cmd_eval::run(a),
         Cmd::Inspect(a) => cmd_inspect::run(&a),
+        Cmd::Experiment { what } => experiment::run(&what),
     }
 }
 

@@ -1,0 +1,70 @@
+//! Where a result came from: the git commit of the working tree, the CPU model and the SIMD
+//! path the kernels take on it (recorded next to every number, DESIGN §9).
+
+use serde::{Deserialize, Serialize};
+
+/// The machine and code a run used.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct MachineInfo {
+    /// `git rev-parse HEAD` of the current directory, or `unknown`.
+    pub git_commit: String,
+    /// /proc/cpuinfo's first `model name`, or `unknown`.
+    pub cpu_model: String,
+    /// The widest SIMD path the kernels dispatch to: `avx512`, `avx2+fma` or `baseline`.
+    pub isa: String,
+    /// Threads of the process's rayon pool.
+    pub threads: usize,
+}
+
+/// The commit of the checkout the process runs in (`unknown` without git or outside a repo).
+pub fn git_commit() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .stderr(std::process::Stdio::null())
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// The first `model name` line of /proc/cpuinfo.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// The SIMD level crosta's kernels pick at run time on this CPU.
+pub fn isa() -> String {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "avx512".into();
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return "avx2+fma".into();
+        }
+    }
+    "baseline".into()
+}
+
+impl MachineInfo {
+    /// Probes the current machine.
+    pub fn probe() -> MachineInfo {
+        MachineInfo {
+            git_commit: git_commit(),
+            cpu_model: cpu_model(),
+            isa: isa(),
+            threads: rayon::current_num_threads(),
+        }
+    }
+}
