@@ -116,6 +116,25 @@ fn bytes(p: &Path) -> Vec<u8> {
     std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
 
+fn text(p: &Path) -> String {
+    std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+/// True when two files hold the same bytes (compared without printing them).
+fn same_bytes(a: &Path, b: &Path) -> bool {
+    bytes(a) == bytes(b)
+}
+
+/// The parameters of a policy checkpoint, by name.
+fn params(p: &Path) -> Vec<(String, Vec<f32>)> {
+    let policy = crosta_models::load_policy(p).unwrap();
+    policy
+        .params()
+        .iter()
+        .map(|(_, q)| (q.name.clone(), q.value.data().to_vec()))
+        .collect()
+}
+
 #[test]
 fn resume_inside_a_cell_equals_an_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
@@ -130,13 +149,6 @@ fn resume_inside_a_cell_equals_an_uninterrupted_run() {
     // Stopped inside training (step 7: between checkpoints 5 and 10, after validation 1 of 2).
     let err = run_exp(&s, &resumed, &["--stop-after-steps", "7"]);
     assert!(err.contains("stopped at step 7"), "{err}");
-    let status = run_ok(&[
-        "experiment",
-        "status",
-        s.to_str().unwrap(),
-        "--out",
-        resumed.to_str().unwrap(),
-    ]);
     let o = crosta(&[
         "experiment",
         "status",
@@ -145,7 +157,7 @@ fn resume_inside_a_cell_equals_an_uninterrupted_run() {
         resumed.to_str().unwrap(),
     ]);
     let table = String::from_utf8_lossy(&o.stdout);
-    assert!(table.contains("partial: step 7/20"), "{status}{table}");
+    assert!(table.contains("partial: step 7/20"), "{table}");
     let report = std::fs::read_to_string(resumed.join("report.md")).unwrap();
     assert!(
         report.contains("PARTIAL") && report.contains("planar-recall/a/base/sta/s0"),
@@ -156,7 +168,7 @@ fn resume_inside_a_cell_equals_an_uninterrupted_run() {
     assert!(err.contains("resuming training at step 7"), "{err}");
     let evals = cell_dir(&resumed, "a", "sta", 0).join("eval");
     assert_eq!(std::fs::read_dir(&evals).unwrap().count(), 1);
-    let kept = bytes(&evals.join("full.json"));
+    let kept = text(&evals.join("full.json"));
     // The last session only runs the missing evaluation.
     let err = run_exp(&s, &resumed, &[]);
     assert!(
@@ -167,16 +179,19 @@ fn resume_inside_a_cell_equals_an_uninterrupted_run() {
         !err.contains("full success"),
         "the finished variant is not re-run: {err}"
     );
-    assert_eq!(bytes(&evals.join("full.json")), kept);
+    assert_eq!(text(&evals.join("full.json")), kept);
 
     assert_eq!(numbers(&resumed), numbers(&straight));
-    for f in ["best.safetensors", "last.safetensors"] {
-        assert_eq!(
-            bytes(&cell_dir(&resumed, "a", "sta", 0).join("run").join(f)),
-            bytes(&cell_dir(&straight, "a", "sta", 0).join("run").join(f)),
-            "{f}"
-        );
-    }
+    let (r, s0) = (
+        cell_dir(&resumed, "a", "sta", 0),
+        cell_dir(&straight, "a", "sta", 0),
+    );
+    assert!(same_bytes(
+        &r.join("run/best.safetensors"),
+        &s0.join("run/best.safetensors")
+    ));
+    // last.safetensors also stores wall time: compare its parameters.
+    assert!(params(&r.join("run/last.safetensors")) == params(&s0.join("run/last.safetensors")));
     // Running a finished experiment again changes nothing.
     let err = run_exp(&s, &resumed, &[]);
     assert!(err.contains("0 to run"), "{err}");
@@ -237,9 +252,8 @@ fn a_changed_setting_reruns_only_the_cells_it_affects() {
     let s = write_spec(tmp.path(), &spec("\"nohist\"", "0", 10, b, "\"full\""));
     let out = tmp.path().join("out");
     run_exp(&s, &out, &[]);
-    let train_a = bytes(&cell_dir(&out, "a", "nohist", 0).join("train.json"));
-    let eval_a = bytes(&cell_dir(&out, "a", "nohist", 0).join("eval/full.json"));
-    let eval_b = bytes(&cell_dir(&out, "b", "nohist", 0).join("eval/full.json"));
+    let train_a = text(&cell_dir(&out, "a", "nohist", 0).join("train.json"));
+    let eval_a = text(&cell_dir(&out, "a", "nohist", 0).join("eval/full.json"));
 
     // Demo b gets more episodes: only its cell re-runs (its data is extended).
     let b2 = b.replace("episodes = 6", "episodes = 8");
@@ -254,7 +268,7 @@ fn a_changed_setting_reruns_only_the_cells_it_affects() {
         "{err}"
     );
     assert_eq!(
-        bytes(&cell_dir(&out, "a", "nohist", 0).join("train.json")),
+        text(&cell_dir(&out, "a", "nohist", 0).join("train.json")),
         train_a
     );
     let r: Value =
@@ -266,7 +280,6 @@ fn a_changed_setting_reruns_only_the_cells_it_affects() {
         .find(|c| c["demo"] == "b")
         .unwrap();
     assert_eq!(b_cell["train"]["dataset"]["episodes"], 8);
-    let _ = eval_b;
 
     // A new eval variant: evaluations only, no cell is trained again.
     let s = write_spec(
@@ -280,11 +293,11 @@ fn a_changed_setting_reruns_only_the_cells_it_affects() {
     );
     assert_eq!(err.matches("masked success").count(), 2, "{err}");
     assert_eq!(
-        bytes(&cell_dir(&out, "a", "nohist", 0).join("train.json")),
+        text(&cell_dir(&out, "a", "nohist", 0).join("train.json")),
         train_a
     );
     assert_eq!(
-        bytes(&cell_dir(&out, "a", "nohist", 0).join("eval/full.json")),
+        text(&cell_dir(&out, "a", "nohist", 0).join("eval/full.json")),
         eval_a
     );
 }
@@ -303,9 +316,11 @@ fn two_jobs_give_the_results_of_one() {
     assert!(err.contains("2 job(s) × 1 thread(s)"), "{err}");
     assert_eq!(numbers(&one), numbers(&two));
     for (arch, seed) in [("sta", 0), ("xattn", 1)] {
-        assert_eq!(
-            bytes(&cell_dir(&one, "a", arch, seed).join("run/best.safetensors")),
-            bytes(&cell_dir(&two, "a", arch, seed).join("run/best.safetensors")),
+        assert!(
+            same_bytes(
+                &cell_dir(&one, "a", arch, seed).join("run/best.safetensors"),
+                &cell_dir(&two, "a", arch, seed).join("run/best.safetensors"),
+            ),
             "{arch} s{seed}"
         );
     }

@@ -125,11 +125,22 @@ const RUNNER_OWNED: [(&str, &str); 4] = [
 /// A key, the section it was written in (for messages) and its value.
 type Layered<'a> = Vec<(&'a str, String, &'a toml::Value)>;
 
-/// Overlays `keys` onto `base` through serde (so the target's own `deny_unknown_fields` and
-/// types apply); an error names the section and key it came from.
-fn overlay<T: Serialize + DeserializeOwned>(o: &str, base: &T, keys: &Layered) -> SpecResult<T> {
+/// Overlays `keys` onto `base` through serde (so the target's own types apply); a key that
+/// is not in `allowed` or has the wrong type is an error naming the section and key.
+fn overlay<T: Serialize + DeserializeOwned>(
+    o: &str,
+    base: &T,
+    keys: &Layered,
+    allowed: &[String],
+) -> SpecResult<T> {
     let mut json = serde_json::to_value(base).expect("config serializes");
     for (key, section, value) in keys {
+        if !allowed.iter().any(|a| a == key) {
+            return Err(SpecError(format!(
+                "{o}: {section}.{key}: unknown key (expected one of {})",
+                allowed.join(", ")
+            )));
+        }
         let v = serde_json::to_value(value)
             .map_err(|e| SpecError(format!("{o}: {section}.{key}: unsupported value: {e}")))?;
         let mut probe = json.clone();
@@ -139,6 +150,22 @@ fn overlay<T: Serialize + DeserializeOwned>(o: &str, base: &T, keys: &Layered) -
         json[*key] = v;
     }
     Ok(serde_json::from_value(json).expect("checked key by key"))
+}
+
+/// The field names of `value` (a struct serialized as an object), minus `drop`, plus `add`.
+fn field_names(value: &impl Serialize, drop: &[&str], add: &[&str]) -> Vec<String> {
+    let json = serde_json::to_value(value).expect("config serializes");
+    let mut names: Vec<String> = json
+        .as_object()
+        .map(|m| {
+            m.keys()
+                .filter(|k| !drop.contains(&k.as_str()))
+                .cloned()
+                .collect()
+        })
+        .unwrap_or_default();
+    names.extend(add.iter().map(|s| s.to_string()));
+    names
 }
 
 /// Later layers win: one entry per key, in the order first seen.
@@ -211,7 +238,12 @@ fn resolve_train(spec: &Spec, task: &str, v: &TrainVariant, seed: u64) -> SpecRe
         progress: false,
         ..TrainConfig::default()
     };
-    let mut cfg = overlay(o, &base, &keys)?;
+    let allowed = field_names(
+        &base,
+        &RUNNER_OWNED.map(|(k, _)| k),
+        &["warmup_fraction", "min_lr_fraction", "chunks", "per_task"],
+    );
+    let mut cfg = overlay(o, &base, &keys, &allowed)?;
     if let Some((s, v)) = chunks {
         match v.as_integer() {
             Some(n) if n >= 1 => cfg.threads = n as usize,
@@ -273,7 +305,8 @@ fn resolve_model(spec: &Spec, v: &TrainVariant, arch: Arch) -> SpecResult<ModelC
         take(&mut keys, "history");
     }
     let base = ModelConfig::preset(&preset, arch).expect("preset checked");
-    let cfg = overlay(o, &base, &keys)?.normalized();
+    let allowed = field_names(&base, &["arch"], &["preset"]);
+    let cfg = overlay(o, &base, &keys, &allowed)?.normalized();
     let context = format!("{o}: model of {} (variant {})", arch.name(), v.name);
     cfg.validate(&context)
         .map_err(|e| SpecError(e.to_string()))?;

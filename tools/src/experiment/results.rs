@@ -23,6 +23,8 @@ pub const RESULTS_FILE: &str = "results.json";
 /// One invocation of `experiment run`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Session {
+    /// Unique id: start time in ms since the Unix epoch and the process id.
+    pub id: String,
     /// Seconds since the Unix epoch at its start.
     pub started_unix: u64,
     /// Its wall seconds (so far, while it runs).
@@ -42,10 +44,10 @@ pub fn read_sessions(out: &Path) -> Vec<Session> {
     read_json(&out.join(SESSIONS_FILE)).unwrap_or_default()
 }
 
-/// Records (or updates, by start time) `s` in `out`'s session log.
+/// Records (or updates, by id) `s` in `out`'s session log.
 pub fn record_session(out: &Path, s: &Session) -> Result<()> {
     let mut all = read_sessions(out);
-    match all.iter_mut().find(|x| x.started_unix == s.started_unix) {
+    match all.iter_mut().find(|x| x.id == s.id) {
         Some(x) => *x = s.clone(),
         None => all.push(s.clone()),
     }

@@ -113,10 +113,12 @@ pub fn run_experiment(spec: &Spec, opts: &RunOptions) -> Result<Results> {
     let jobs = opts.jobs.unwrap_or(spec.run.jobs).max(1);
     let jobs = jobs.min(todo.len().max(1));
     let per_job = (threads / jobs).max(1);
+    let since_epoch = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or_default();
     let mut session = Session {
-        started_unix: SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map_or(0, |d| d.as_secs()),
+        id: format!("{}-{}", since_epoch.as_millis(), std::process::id()),
+        started_unix: since_epoch.as_secs(),
         wall_seconds: 0.0,
         jobs,
         threads_per_job: per_job,

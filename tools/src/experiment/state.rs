@@ -6,6 +6,7 @@ use super::records::{
     read_json, EvalRecord, TrainRecord, CELL_FILE, EVAL_DIR, RUN_DIR, TRAIN_FILE,
 };
 use super::spec::{EvalVariant, Spec};
+use crosta_autograd::SafeFile;
 use crosta_models::train::{read_metrics, LAST_CKPT, METRICS_FILE};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
@@ -20,13 +21,13 @@ pub enum Status {
     Pending,
     /// Its directory holds a run with other settings: it will be re-run from scratch.
     Stale,
-    /// Training interrupted at `step` of `steps` (resumes from the last checkpoint ≤ step).
+    /// Training interrupted; it resumes at `step` (its last checkpoint) of `steps`.
     Training {
-        /// Last step logged.
+        /// Step of the last checkpoint (0 before the first).
         step: usize,
         /// Steps the cell trains.
         steps: usize,
-        /// Training seconds logged so far.
+        /// Training wall seconds logged so far.
         seconds: f64,
     },
     /// Trained; `done` of `total` evaluation variants finished.
@@ -71,7 +72,8 @@ impl CellState {
         }
     }
 
-    /// Core-seconds spent so far (training and evaluation wall time × the job's threads).
+    /// Core-seconds spent so far: training and evaluation wall time × the job's threads (an
+    /// unfinished training counts its wall seconds only; its job's threads are not recorded).
     pub fn core_seconds(&self) -> f64 {
         let train = match (&self.train, &self.status) {
             (Some(t), _) => t.train_seconds * t.threads as f64,
@@ -125,14 +127,20 @@ pub fn cell_state(spec: &Spec, out: &Path, cell: &Cell) -> CellState {
     state.train = read_json::<TrainRecord>(&dir.join(TRAIN_FILE));
     if state.train.is_none() {
         let run = dir.join(RUN_DIR);
-        let last = read_metrics(&run.join(METRICS_FILE))
+        // Training resumes from the last checkpoint's step; the log may be a little ahead.
+        let ckpt_step = SafeFile::open(run.join(LAST_CKPT)).ok().and_then(|f| {
+            f.metadata()
+                .get("step")
+                .and_then(|s| s.parse::<usize>().ok())
+        });
+        let logged = read_metrics(&run.join(METRICS_FILE))
             .ok()
             .and_then(|m| m.last().cloned());
-        if run.join(LAST_CKPT).exists() || last.is_some() {
+        if ckpt_step.is_some() || logged.is_some() {
             state.status = Status::Training {
-                step: last.as_ref().map_or(0, |r| r.step),
+                step: ckpt_step.unwrap_or(0),
                 steps: cell.train.steps,
-                seconds: last.map_or(0.0, |r| r.elapsed_s),
+                seconds: logged.map_or(0.0, |r| r.elapsed_s),
             };
         }
         return state;
