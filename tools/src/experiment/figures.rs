@@ -317,3 +317,203 @@ pub fn draw(out: &Path, figs: &[FigureData]) -> Result<Vec<String>> {
     }
     Ok(files)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::records::{EvalRecord, EvalResult};
+    use super::super::results::{groups, CellResult, Results};
+    use super::super::spec::SpecAdjust;
+    use super::super::state::Status;
+    use super::*;
+    use serde_json::Value;
+
+    /// A history + masking + teaser spec with every figure; the task id is never run.
+    const SPEC: &str = r#"
+name = "f"
+tasks = ["planar-recall"]
+archs = ["sta", "nohist"]
+train_seeds = [0, 1]
+[model]
+history = 3
+[[demos]]
+name = "recovery"
+episodes = 1
+[[demos]]
+name = "clean"
+episodes = 1
+success_only = true
+[train]
+steps = 1
+[[train_variants]]
+name = "k3"
+[[train_variants]]
+name = "k1"
+model.history = 1
+[eval]
+episodes = 10
+variants = ["full", "masked", "history=3", "history=1", "history=0"]
+[report]
+figures = ["main", "masking", "history", "teaser"]
+"#;
+
+    /// Fabricated success: a function of the cell and variant, so every point is checkable.
+    fn rate(arch: &str, demo: &str, variant: &str, seed: u64, ev: &str) -> f64 {
+        let base = if arch == "sta" { 0.5 } else { 0.2 };
+        let demo_shift = if demo == "clean" { -0.1 } else { 0.0 };
+        let k_shift = if variant == "k1" { -0.1 } else { 0.0 };
+        let ev_shift = match ev {
+            "masked" => -0.2,
+            "history=1" => -0.05,
+            "history=0" => -0.15,
+            _ => 0.0,
+        };
+        base + demo_shift + k_shift + ev_shift + 0.1 * seed as f64
+    }
+
+    fn results(spec: &Spec) -> Results {
+        let cells: Vec<CellResult> = spec
+            .cells
+            .iter()
+            .map(|c| {
+                let evals = spec
+                    .eval_variants
+                    .iter()
+                    .map(|v| {
+                        let ev = v.name();
+                        let skip = matches!(v, EvalVariant::History(k) if *k > c.model.history);
+                        let r = rate(c.arch.name(), &c.demo, &c.variant, c.seed, &ev);
+                        let record = EvalRecord {
+                            variant: ev.clone(),
+                            settings: Value::Null,
+                            skipped: skip.then(|| "K > k".to_string()),
+                            result: (!skip).then(|| EvalResult {
+                                success_rate: r,
+                                successes: (r * 10.0).round() as usize,
+                                episodes: 10,
+                                per_seed: vec![(1000, r)],
+                                grasp_rate: 0.0,
+                                failure_counts: Default::default(),
+                                mean_episode_len: 1.0,
+                                history: 0,
+                                policy_us_per_step: 0.0,
+                                env_us_per_step: 0.0,
+                                wall_seconds: 0.0,
+                            }),
+                            threads: 1,
+                        };
+                        (ev, record)
+                    })
+                    .collect();
+                CellResult {
+                    id: c.id(),
+                    task: c.task.clone(),
+                    demo: c.demo.clone(),
+                    train_variant: c.variant.clone(),
+                    arch: c.arch.name().into(),
+                    seed: c.seed,
+                    status: Status::Done,
+                    train: None,
+                    evals,
+                }
+            })
+            .collect();
+        let mut r: Results = serde_json::from_value(serde_json::json!({
+            "experiment": "f", "description": "", "spec_file": "f.toml", "spec": null,
+            "machine": {"git_commit": "x", "cpu_model": "x", "isa": "x", "threads": 1},
+            "sessions": [], "total_wall_seconds": 0.0, "complete": true, "cells_total": 0,
+            "cells_done": 0, "missing_cells": [], "cells": [], "groups": []
+        }))
+        .unwrap();
+        r.groups = groups(spec, &cells);
+        r.cells = cells;
+        r
+    }
+
+    fn close(a: f64, b: f64) -> bool {
+        (a - b).abs() < 1e-9
+    }
+
+    #[test]
+    fn figure_data_follows_the_results_and_draws() {
+        let spec = Spec::parse(SPEC, "f.toml", &SpecAdjust::default()).unwrap();
+        let r = results(&spec);
+        let (figs, notes) = figure_data(&spec, &r);
+        assert!(notes.is_empty(), "{notes:?}");
+        let files: Vec<&str> = figs.iter().map(FigureData::file).collect();
+        assert_eq!(
+            files,
+            [
+                "main.png",
+                "masking-planar-recall.png",
+                "history-planar-recall.png",
+                "teaser-planar-recall.png"
+            ]
+        );
+        // main: sta over seeds 0.5, 0.6 → 55 ± std, with both seeds as dots.
+        let FigureData::Bars { groups: g, .. } = &figs[0] else {
+            panic!()
+        };
+        let sta = &g[0].bars[0];
+        assert_eq!(
+            (g[0].label.as_str(), sta.label.as_str()),
+            ("planar-recall", "sta")
+        );
+        assert!(close(sta.mean, 55.0) && close(sta.points[1], 60.0));
+        assert!(close(sta.err.unwrap(), 100.0 * (0.005f64).sqrt()));
+        // masking: groups arch × variant, bars full then masked (20 points lower).
+        let FigureData::Bars { groups: g, .. } = &figs[1] else {
+            panic!()
+        };
+        assert_eq!(g.len(), 4);
+        assert_eq!(g[1].label, "sta (k1)");
+        assert!(close(g[1].bars[0].mean - g[1].bars[1].mean, 20.0));
+        // history: sta trained at k=3 evaluated at K = 0, 1, 3; reference trained at K = 1.
+        let FigureData::Lines { series, .. } = &figs[2] else {
+            panic!()
+        };
+        let inf = series
+            .iter()
+            .find(|s| s.label == "sta trained at k=3")
+            .unwrap();
+        let xs: Vec<f64> = inf.points.iter().map(|p| p.0).collect();
+        assert_eq!(xs, [0.0, 1.0, 3.0]);
+        assert!(close(inf.points[0].1, 100.0 * (0.55 - 0.15)));
+        let refs = series
+            .iter()
+            .find(|s| s.label == "sta trained at K")
+            .unwrap();
+        assert_eq!(refs.points.len(), 1);
+        assert!(
+            close(refs.points[0].0, 1.0) && close(refs.points[0].1, 100.0 * (0.55 - 0.1 - 0.05))
+        );
+        // nohist (k = 0) has only its own point; no reference line.
+        assert!(series.iter().all(|s| s.label != "nohist trained at K"));
+        // teaser: per arch, recovery-rich above successful-only by 10 points.
+        let FigureData::Bars { groups: g, .. } = &figs[3] else {
+            panic!()
+        };
+        assert_eq!(g[0].bars[1].label, "clean (successful only)");
+        assert!(close(g[0].bars[0].mean - g[0].bars[1].mean, 10.0));
+
+        let dir = tempfile::tempdir().unwrap();
+        let written = draw(dir.path(), &figs).unwrap();
+        assert_eq!(written.len(), 4);
+        for f in written {
+            let file = std::fs::File::open(dir.path().join(&f)).unwrap();
+            let info = png::Decoder::new(std::io::BufReader::new(file))
+                .read_info()
+                .unwrap();
+            assert_eq!((info.info().width, info.info().height), (960, 600), "{f}");
+        }
+    }
+
+    #[test]
+    fn figures_without_data_are_noted_not_drawn() {
+        let spec = Spec::parse(SPEC, "f.toml", &SpecAdjust::default()).unwrap();
+        let mut r = results(&spec);
+        r.groups.iter_mut().for_each(|g| g.summary = None);
+        let (figs, notes) = figure_data(&spec, &r);
+        assert!(figs.is_empty());
+        assert_eq!(notes.len(), 4);
+    }
+}

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 /// The machine and code a run used.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct MachineInfo {
-    /// `git rev-parse HEAD` of the current directory, or `unknown`.
+    /// The commit (see [`git_commit`]).
     pub git_commit: String,
     /// /proc/cpuinfo's first `model name`, or `unknown`.
     pub cpu_model: String,
@@ -16,16 +16,27 @@ pub struct MachineInfo {
     pub threads: usize,
 }
 
-/// The commit of the checkout the process runs in (`unknown` without git or outside a repo).
+/// `git rev-parse HEAD` in the current directory, else in the directory of the running
+/// binary (a `target/` inside the checkout it was built from), else `unknown`.
 pub fn git_commit() -> String {
-    std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .stderr(std::process::Stdio::null())
-        .output()
+    let exe_dir = std::env::current_exe()
         .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .filter(|s| !s.is_empty())
+        .and_then(|p| p.parent().map(|d| d.to_path_buf()));
+    let dirs = [Some(std::path::PathBuf::from(".")), exe_dir];
+    dirs.iter()
+        .flatten()
+        .find_map(|dir| {
+            std::process::Command::new("git")
+                .arg("-C")
+                .arg(dir)
+                .args(["rev-parse", "HEAD"])
+                .stderr(std::process::Stdio::null())
+                .output()
+                .ok()
+                .filter(|o| o.status.success())
+                .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+                .filter(|s| !s.is_empty())
+        })
         .unwrap_or_else(|| "unknown".into())
 }
 

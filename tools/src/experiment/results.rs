@@ -149,7 +149,7 @@ fn cell_result(spec: &Spec, out: &Path, c: &Cell) -> CellResult {
 }
 
 /// Groups over training seeds, in spec order, with STA's verdict against every rival.
-fn groups(spec: &Spec, cells: &[CellResult]) -> Vec<Group> {
+pub(super) fn groups(spec: &Spec, cells: &[CellResult]) -> Vec<Group> {
     let mut out = Vec::new();
     for task in &spec.tasks {
         for demo in &spec.demos {
