@@ -13,7 +13,7 @@ mod cmd_demo;
 mod cmd_eval;
 mod cmd_inspect;
 mod cmd_train;
-mod plot;
+mod experiment;
 mod pyenv;
 
 use clap::{Parser, Subcommand};
@@ -58,6 +58,11 @@ enum Cmd {
         #[command(subcommand)]
         what: cmd_dataset::DatasetCmd,
     },
+    /// Resumable studies from a spec file (experiments/*.toml): run, status, report.
+    Experiment {
+        #[command(subcommand)]
+        what: experiment::ExperimentCmd,
+    },
 }
 
 /// `crosta bench …` targets.
@@ -95,6 +100,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Eval(a) => cmd_eval::run(a),
         Cmd::Inspect(a) => cmd_inspect::run(&a),
         Cmd::AttentionMap(a) => cmd_attention_map::run(a),
+        Cmd::Experiment { what } => experiment::run(&what),
     }
 }
 
