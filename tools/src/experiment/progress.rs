@@ -42,7 +42,7 @@ impl ExperimentProgress {
         };
         let bar = ProgressBar::with_draw_target(Some(len), target);
         bar.set_style(
-            ProgressStyle::with_template("{bar:24.cyan/blue} {msg}")
+            ProgressStyle::with_template("{bar:24.cyan/blue} {wide_msg}")
                 .expect("valid template")
                 .progress_chars("=> "),
         );
@@ -146,16 +146,14 @@ impl ExperimentProgress {
         self.redraw(false);
     }
 
-    /// Ends the bar, leaving the last line on a terminal.
+    /// Ends the bar (cleared on a terminal) with one last plain line.
     pub fn finish(&mut self) {
         self.stages.clear();
         self.main_stage = None;
         if self.tty {
-            self.bar.set_message(self.line());
-            self.bar.finish();
-        } else {
-            eprintln!("[experiment] {}", self.line());
+            self.bar.finish_and_clear();
         }
+        eprintln!("[experiment] {}", self.line());
     }
 }
 
