@@ -44,12 +44,20 @@ pub fn render(r: &Results) -> String {
         .iter()
         .map(|x| format!("{}×{}", x.jobs, x.threads_per_job))
         .collect();
+    // The code that produced the cells is the sessions' commits (HEAD may have moved since).
+    let mut commits: Vec<&str> = r.sessions.iter().map(|x| x.git_commit.as_str()).collect();
+    commits.dedup();
+    let commits = if commits.is_empty() {
+        r.machine.git_commit.clone()
+    } else {
+        commits.join("`, `")
+    };
     let _ = writeln!(
         s,
         "Spec `{}`; commit `{}`; CPU {} ({}), {} threads; {} session(s) (jobs × threads: {}), \
          total wall time {}.\n",
         r.spec_file,
-        r.machine.git_commit,
+        commits,
         r.machine.cpu_model,
         r.machine.isa,
         r.machine.threads,
