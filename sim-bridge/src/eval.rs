@@ -27,6 +27,13 @@ pub fn eval_base_seed(s: u64) -> u64 {
     EVAL_SEED_OFFSET.wrapping_add(s.wrapping_mul(EVAL_SEED_STRIDE))
 }
 
+/// The step limit of an evaluation episode: `flag` when given; else, on a ManiSkill task, the
+/// limit the policy's demonstrations were collected with (`trained`, 0 = unknown): ManiSkill's
+/// registered limits leave no room to recover; else None (the task's own limit).
+pub fn episode_step_limit(env_id: &str, trained: usize, flag: Option<usize>) -> Option<usize> {
+    flag.or_else(|| (env_id.starts_with("maniskill:") && trained > 0).then_some(trained))
+}
+
 /// How to evaluate.
 #[derive(Clone, Debug)]
 pub struct EvalOptions {
@@ -251,6 +258,21 @@ pub fn evaluate(policy: &dyn Policy, env_id: &str, opts: &EvalOptions) -> Bridge
 mod tests {
     use super::*;
     use crosta_models::{build_policy, Arch, ModelConfig};
+
+    #[test]
+    fn step_limit_is_the_flag_else_the_trained_one_on_maniskill() {
+        assert_eq!(episode_step_limit("planar-peg", 90, Some(7)), Some(7));
+        assert_eq!(episode_step_limit("planar-peg", 90, None), None);
+        assert_eq!(
+            episode_step_limit("maniskill:StackCube-v1", 90, None),
+            Some(90)
+        );
+        assert_eq!(episode_step_limit("maniskill:StackCube-v1", 0, None), None);
+        assert_eq!(
+            episode_step_limit("maniskill:StackCube-v1", 90, Some(5)),
+            Some(5)
+        );
+    }
 
     fn tiny(arch: Arch, spec: &crosta_core::EnvSpec) -> Box<dyn Policy> {
         let cfg = ModelConfig {

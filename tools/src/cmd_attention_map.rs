@@ -104,7 +104,8 @@ pub fn run(a: Args) -> Result<()> {
     }
     let layers = cfg.n_layers;
     let layer = parse_layer(&a.layer, layers)?;
-    let max_steps = crate::cmd_eval::step_limit(policy.as_ref(), &a.env, a.max_steps);
+    let max_steps =
+        crosta_sim::eval::episode_step_limit(&a.env, policy.spec().max_episode_steps, a.max_steps);
     let recorded = record_maps(policy.as_ref(), &a.env, a.seed, &steps, max_steps)?;
     let heads = cfg.n_heads;
     let mut report = Report {

@@ -3,7 +3,7 @@
 //! masked inference / shorter history; table and JSON report.
 
 use anyhow::{bail, Context, Result};
-use crosta_sim::eval::{evaluate, parse_step_mode, EvalOptions};
+use crosta_sim::eval::{episode_step_limit, evaluate, parse_step_mode, EvalOptions};
 use std::path::PathBuf;
 
 /// Options of `crosta eval`.
@@ -51,17 +51,6 @@ pub struct Args {
     json: Option<PathBuf>,
 }
 
-/// The step limit of rollouts on `env`: `flag` when given, else for ManiSkill tasks the limit
-/// the policy's demonstrations were collected with (None: the task's own).
-pub fn step_limit(
-    policy: &dyn crosta_models::Policy,
-    env: &str,
-    flag: Option<usize>,
-) -> Option<usize> {
-    let trained = policy.spec().max_episode_steps;
-    flag.or_else(|| (env.starts_with("maniskill:") && trained > 0).then_some(trained))
-}
-
 /// Runs `crosta eval`.
 pub fn run(a: Args) -> Result<()> {
     if a.seeds.is_empty() {
@@ -73,7 +62,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     let policy = crosta_models::load_policy(&a.ckpt)
         .with_context(|| format!("loading checkpoint {}", a.ckpt.display()))?;
-    let max_steps = step_limit(policy.as_ref(), &a.env, a.max_steps);
+    let max_steps = episode_step_limit(&a.env, policy.spec().max_episode_steps, a.max_steps);
     let opts = EvalOptions {
         episodes: a.episodes,
         seeds: a.seeds.clone(),

@@ -499,9 +499,110 @@ fn bad_specs_and_flags_fail_with_one_line() {
 
     let o = crosta(&[
         "experiment",
+        "run",
+        s.to_str().unwrap(),
+        "--only-tasks",
+        "planar-pег",
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("--only-tasks") && err.contains("planar-pег") && err.contains("planar-recall"),
+        "{err}"
+    );
+
+    let o = crosta(&[
+        "experiment",
         "status",
         tmp.path().join("none.toml").to_str().unwrap(),
     ]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("none.toml"));
+}
+
+#[test]
+fn only_tasks_runs_and_collects_only_those_tasks() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = spec("\"nohist\"", "0", 10, "", "\"full\"").replace(
+        "tasks = [\"planar-recall\"]",
+        "tasks = [\"planar-recall\", \"planar-peg\"]",
+    );
+    let s = write_spec(tmp.path(), &text);
+    let out = tmp.path().join("out");
+    run_exp(&s, &out, &["--only-tasks", "planar-peg"]);
+    let r: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    assert_eq!(
+        (r["cells_done"].as_u64(), r["cells_total"].as_u64()),
+        (Some(1), Some(2))
+    );
+    let data: Vec<String> = std::fs::read_dir(out.join("data"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(data, vec!["planar-peg".to_string()], "{data:?}");
+}
+
+#[test]
+fn a_cell_with_equal_settings_is_copied_from_another_experiment() {
+    let tmp = tempfile::tempdir().unwrap();
+    let a_dir = tmp.path().join("a");
+    std::fs::create_dir_all(&a_dir).unwrap();
+    let a = write_spec(&a_dir, &spec("\"nohist\"", "0", 10, "", "\"full\""));
+    let out_a = tmp.path().join("out-a");
+    run_exp(&a, &out_a, &[]);
+
+    // Another study: other names for the demo setting, one more eval variant, the same
+    // training; it names out-a (a sibling of its output) in [run] reuse.
+    let b_dir = tmp.path().join("b");
+    std::fs::create_dir_all(&b_dir).unwrap();
+    let b_text = spec("\"nohist\"", "0", 10, "", "\"full\", \"masked\"")
+        .replace("name = \"tiny\"", "name = \"tiny-b\"")
+        .replace("name = \"a\"", "name = \"b\"")
+        + "[run]\nreuse = [\"out-a\"]\n";
+    let b = write_spec(&b_dir, &b_text);
+    let out_b = tmp.path().join("out-b");
+    let o = crosta(&[
+        "experiment",
+        "run",
+        b.to_str().unwrap(),
+        "--out",
+        out_b.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("data planar-recall/b: copied from"), "{err}");
+    assert!(err.contains("trained cell copied from"), "{err}");
+    let (cell_a, cell_b) = (
+        cell_dir(&out_a, "a", "nohist", 0),
+        cell_dir(&out_b, "b", "nohist", 0),
+    );
+    assert!(cell_b.join("reused.json").is_file());
+    assert!(same_bytes(
+        &cell_a.join("run/best.safetensors"),
+        &cell_b.join("run/best.safetensors")
+    ));
+    let result = |p: &Path| -> Value {
+        serde_json::from_str::<Value>(&text(p)).unwrap()["result"]["success_rate"].clone()
+    };
+    assert_eq!(
+        result(&cell_a.join("eval/full.json")),
+        result(&cell_b.join("eval/full.json"))
+    );
+    assert!(cell_b.join("eval/masked.json").is_file());
+
+    // A training setting that differs is not copied: it trains.
+    let c = write_spec(&b_dir, &b_text.replace("steps = 10", "steps = 11"));
+    let o = crosta(&[
+        "experiment",
+        "run",
+        c.to_str().unwrap(),
+        "--out",
+        out_b.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(!err.contains("trained cell copied from"), "{err}");
+    assert!(!cell_b.join("reused.json").exists());
 }

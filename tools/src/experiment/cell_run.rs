@@ -9,16 +9,17 @@ use super::records::{
     changed_keys, read_json, write_json, EvalRecord, EvalResult, TrainRecord, CELL_FILE, EVAL_DIR,
     RUN_DIR, TRAIN_FILE,
 };
-use super::spec::{EvalVariant, Spec, MANISKILL_PREFIX};
-use super::state::{eval_settings, TRAIN_SHARE};
+use super::reuse;
+use super::spec::{EvalVariant, Spec};
+use super::state::{cell_state, eval_settings, TRAIN_SHARE};
 use anyhow::{Context, Result};
 use crosta_autograd::SafeFile;
 use crosta_models::data::{Dataset, DatasetStats};
 use crosta_models::train::{Trainer, ValFn, BEST_CKPT, LAST_CKPT};
 use crosta_models::{build_policy, load_policy, ModelError, Policy};
-use crosta_sim::eval::{evaluate, EvalOptions};
+use crosta_sim::eval::{episode_step_limit, evaluate, EvalOptions};
 use serde_json::Value;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::mpsc::Sender;
 use std::time::Instant;
 
@@ -92,24 +93,27 @@ impl Reporter {
     }
 }
 
-/// The step limit for evaluating on `task`: the spec's, else for ManiSkill tasks the limit the
-/// demonstrations were collected with (ManiSkill's registered limits leave no room to recover).
-fn eval_max_steps(spec: &Spec, task: &str, policy_limit: usize) -> Option<usize> {
-    spec.eval.max_steps.or_else(|| {
-        (task.starts_with(MANISKILL_PREFIX) && policy_limit > 0).then_some(policy_limit)
-    })
-}
-
 /// Runs (or continues) cell `idx` of `spec` in `out` on the current rayon pool.
 pub fn run_cell(
     spec: &Spec,
     out: &Path,
     idx: usize,
     stop: StopRules,
+    sources: &[PathBuf],
     rep: &Reporter,
 ) -> Result<Outcome> {
     let cell = &spec.cells[idx];
     let dir = cell.dir(out);
+    if cell_state(spec, out, cell).train.is_none() {
+        if let Some(src) = reuse::find_trained(spec, cell, sources) {
+            reuse::import_trained(&src, &dir, &cell.settings(spec))?;
+            rep.log(format!(
+                "{}: trained cell copied from {} (same settings)",
+                cell.id(),
+                src.display()
+            ));
+        }
+    }
     prepare_dir(spec, cell, &dir, rep)?;
     let trained = read_json::<TrainRecord>(&dir.join(TRAIN_FILE)).is_some();
     if !trained && train_cell(spec, out, cell, &dir, stop, rep)?.is_none() {
@@ -183,7 +187,7 @@ fn train_cell(
         episodes: v.episodes,
         seeds: vec![v.seed],
         num_envs: v.num_envs.unwrap_or(spec.eval.num_envs),
-        max_steps: eval_max_steps(spec, &cell.task, ds.spec().max_episode_steps),
+        max_steps: episode_step_limit(&cell.task, ds.spec().max_episode_steps, spec.eval.max_steps),
         step_mode: spec.step_mode,
         bf16_weights: spec.eval.bf16,
         ..EvalOptions::default()
@@ -344,7 +348,11 @@ fn evaluate_variant(
         episodes: spec.eval.episodes,
         seeds: spec.eval.seeds.clone(),
         num_envs: spec.eval.num_envs,
-        max_steps: eval_max_steps(spec, &cell.task, policy.spec().max_episode_steps),
+        max_steps: episode_step_limit(
+            &cell.task,
+            policy.spec().max_episode_steps,
+            spec.eval.max_steps,
+        ),
         mask_exteroceptive: v == EvalVariant::Masked,
         history: match v {
             EvalVariant::History(h) => Some(h),

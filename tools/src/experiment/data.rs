@@ -7,6 +7,7 @@
 //! `data/<task>/<demo>/successful/` (the episodes in which the expert succeeded).
 
 use super::cell::task_dir_name;
+use super::reuse;
 use super::spec::{DemoSpec, MANISKILL_PREFIX};
 use super::write_atomic;
 use crate::cmd_collect::{EMBEDDED_PERTURB_PROB, MANISKILL_PERTURB_PROB, MANISKILL_PERTURB_STEPS};
@@ -85,13 +86,14 @@ fn finished_with(dir: &Path, episodes: usize) -> bool {
 
 /// Makes sure the dataset of (`task`, `demo`) is complete: collects it (or continues an
 /// interrupted collection), re-collects from scratch when its settings changed (saying so
-/// through `log`), filters successful episodes for `success_only`. Returns the statistics of
+/// through `log`; a finished equal dataset in `sources` is copied instead), filters successful episodes for `success_only`. Returns the statistics of
 /// the dataset cells train on.
 pub fn ensure_dataset(
     out: &Path,
     task: &str,
     demo: &DemoSpec,
     threads: usize,
+    sources: &[PathBuf],
     log: &mut dyn FnMut(String),
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<DatasetStats> {
@@ -124,6 +126,16 @@ pub fn ensure_dataset(
         "episodes": demo.episodes,
     }))?;
     write_atomic(&stamp, stamp_text.as_bytes())?;
+    if !finished_with(&collected, demo.episodes) {
+        if let Some(src) = reuse::find_dataset(task, &want, demo.episodes, sources, finished_with) {
+            reuse::import_dataset(&src, &collected)?;
+            log(format!(
+                "data {task}/{}: copied from {}",
+                demo.name,
+                src.display()
+            ));
+        }
+    }
     if !finished_with(&collected, demo.episodes) {
         let opts = collect_options(task, demo, threads);
         collect_to_dataset(task, &opts, &collected, progress)

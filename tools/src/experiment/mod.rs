@@ -17,6 +17,7 @@ mod progress;
 mod records;
 mod report;
 mod results;
+mod reuse;
 mod runner;
 mod spec;
 mod state;
@@ -64,6 +65,15 @@ pub struct RunArgs {
     /// Run only the cells of these architectures (comma-separated).
     #[arg(long, value_delimiter = ',', value_name = "ARCH,..")]
     pub only_archs: Option<Vec<String>>,
+    /// Run only the cells of these tasks (comma-separated, as the spec writes them); only
+    /// their datasets are collected.
+    #[arg(long, value_delimiter = ',', value_name = "TASK,..")]
+    pub only_tasks: Option<Vec<String>>,
+    /// Copy finished cells and datasets with equal settings from these other experiments'
+    /// output directories instead of training or collecting again (comma-separated; adds to
+    /// the spec's `[run] reuse`).
+    #[arg(long, value_delimiter = ',', value_name = "DIR,..")]
+    pub reuse: Vec<PathBuf>,
     /// Run at most N cells in this invocation.
     #[arg(long, value_name = "N")]
     pub max_cells: Option<usize>,
@@ -124,6 +134,8 @@ pub fn run(cmd: &ExperimentCmd) -> Result<()> {
                 out: a.target.out.clone().unwrap_or_else(|| default_out(&spec)),
                 jobs: a.jobs,
                 only_archs: a.only_archs.clone(),
+                only_tasks: a.only_tasks.clone(),
+                reuse: a.reuse.clone(),
                 max_cells: a.max_cells,
                 stop: StopRules {
                     after_steps: a.stop_after_steps,

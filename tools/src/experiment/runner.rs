@@ -13,6 +13,7 @@ use super::data::ensure_dataset;
 use super::machine::git_commit;
 use super::progress::ExperimentProgress;
 use super::results::{record_session, Results, Session};
+use super::reuse;
 use super::spec::{Spec, MANISKILL_PREFIX};
 use super::state::cell_state;
 use super::write_report;
@@ -33,6 +34,11 @@ pub struct RunOptions {
     pub jobs: Option<usize>,
     /// Run only the cells of these architectures (the report still covers every cell).
     pub only_archs: Option<Vec<String>>,
+    /// Run only the cells of these tasks (only their datasets are collected).
+    pub only_tasks: Option<Vec<String>>,
+    /// Output directories of other experiments to copy finished cells and datasets from
+    /// (besides the spec's `[run] reuse`).
+    pub reuse: Vec<PathBuf>,
     /// Run at most this many cells in this invocation.
     pub max_cells: Option<usize>,
     /// Test hooks that stop inside a cell.
@@ -62,11 +68,19 @@ fn selected_cells(spec: &Spec, opts: &RunOptions) -> Result<Vec<usize>> {
                 .collect::<Result<_>>()?,
         ),
     };
+    if let Some(tasks) = &opts.only_tasks {
+        if let Some(t) = tasks.iter().find(|t| !spec.tasks.contains(t)) {
+            bail!(
+                "--only-tasks: '{t}' is not one of the spec's tasks ({})",
+                spec.tasks.join(", ")
+            );
+        }
+    }
     Ok((0..spec.cells.len())
         .filter(|&i| {
-            archs
-                .as_ref()
-                .is_none_or(|a| a.contains(&spec.cells[i].arch))
+            let c = &spec.cells[i];
+            archs.as_ref().is_none_or(|a| a.contains(&c.arch))
+                && opts.only_tasks.as_ref().is_none_or(|t| t.contains(&c.task))
         })
         .collect())
 }
@@ -140,6 +154,17 @@ pub fn run_experiment(spec: &Spec, opts: &RunOptions) -> Result<Results> {
         ));
     }
     record_session(out, &session)?;
+    let sources = reuse::sources(spec, out, &opts.reuse);
+    if !sources.is_empty() {
+        progress.log(&format!(
+            "reusing finished cells and datasets with equal settings from {}",
+            sources
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+    }
 
     // Datasets first: shared per task × demo setting, collected with every thread.
     let mut needed: Vec<(String, String)> = Vec::new();
@@ -165,6 +190,7 @@ pub fn run_experiment(spec: &Spec, opts: &RunOptions) -> Result<Results> {
                 task,
                 demo,
                 threads,
+                &sources,
                 &mut |m| logs.push(m),
                 &mut |d, n| p.main_stage(Some(format!("{label}: {d}/{n} episodes"))),
             )?
@@ -194,6 +220,7 @@ pub fn run_experiment(spec: &Spec, opts: &RunOptions) -> Result<Results> {
             let tx = tx.clone();
             let (queue, stop_flag) = (&queue, &stop_flag);
             let stop_rules = opts.stop;
+            let sources = &sources;
             scope.spawn(move || {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(per_job)
@@ -220,7 +247,7 @@ pub fn run_experiment(spec: &Spec, opts: &RunOptions) -> Result<Results> {
                         cell: idx,
                     };
                     let res = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                        pool.install(|| run_cell(spec, out, idx, stop_rules, &rep))
+                        pool.install(|| run_cell(spec, out, idx, stop_rules, sources, &rep))
                     }));
                     let outcome = match res {
                         Ok(Ok(o)) => Ok(o),

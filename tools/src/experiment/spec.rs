@@ -181,6 +181,11 @@ pub struct RunSpec {
     /// Threads in all (default: the rayon pool size, i.e. `RAYON_NUM_THREADS` or the cores).
     #[serde(default)]
     pub threads: Option<usize>,
+    /// Other experiments whose finished cells and datasets this one may copy instead of
+    /// training or collecting again (names of sibling output directories, e.g. `"paper-main"`
+    /// for `runs/experiments/paper-main`; see `reuse.rs`).
+    #[serde(default)]
+    pub reuse: Vec<String>,
 }
 
 fn default_jobs() -> usize {
@@ -192,6 +197,7 @@ impl Default for RunSpec {
         RunSpec {
             jobs: 1,
             threads: None,
+            reuse: Vec::new(),
         }
     }
 }
@@ -549,6 +555,18 @@ impl Spec {
         if let Some(t) = raw.run.threads {
             positive(o, "run.threads", t)?;
         }
+        for (i, r) in raw.run.reuse.iter().enumerate() {
+            let plain = !r.is_empty()
+                && r != "."
+                && r != ".."
+                && !r.contains(['/', '\\'])
+                && r != &raw.name;
+            if !plain {
+                return Err(SpecError(format!(
+                    "{o}: run.reuse[{i}]: '{r}' must name another experiment (a sibling output directory name, not a path and not this experiment)"
+                )));
+            }
+        }
         let mut spec = Spec {
             origin: origin.to_string(),
             name: raw.name,
@@ -840,6 +858,10 @@ num_envs = 2
                 "eval.step_mode",
             ),
             (edit("num_envs = 2", "num_envs = 0"), "eval.num_envs"),
+            (
+                edit("num_envs = 2", "num_envs = 2\n[run]\nreuse = [\"../x\"]"),
+                "run.reuse[0]",
+            ),
             (
                 edit(
                     "num_envs = 2",

@@ -1,7 +1,9 @@
 //! `crosta experiment status`: a table of every cell (done / partial with its step or
 //! evaluations / pending / stale), the core-seconds spent so far and an estimate of what is
-//! left, from the measured seconds per training step and per evaluation.
+//! left, from the measured seconds per training step and per evaluation; pending cells that
+//! `[run] reuse` will copy from another experiment are marked and not counted as training.
 
+use super::reuse;
 use super::spec::Spec;
 use super::state::{cell_state, CellState, Status};
 use crosta_ui::progress::fmt_secs;
@@ -22,11 +24,22 @@ pub fn render(spec: &Spec, out: &Path) -> String {
         .max()
         .unwrap_or(4)
         .max(4);
+    let sources = reuse::sources(spec, out, &[]);
+    let copyable: Vec<bool> = spec
+        .cells
+        .iter()
+        .zip(&states)
+        .map(|(c, st)| st.train.is_none() && reuse::find_trained(spec, c, &sources).is_some())
+        .collect();
     let mut s = String::new();
     let _ = writeln!(s, "{:<width$}  {:<28}  {:>10}", "cell", "state", "core-s");
     let (mut done, mut partial, mut pending) = (0, 0, 0);
-    for (c, st) in spec.cells.iter().zip(&states) {
+    for ((c, st), &copy) in spec.cells.iter().zip(&states).zip(&copyable) {
         let state = match &st.status {
+            _ if copy => {
+                pending += 1;
+                "pending (trained copy found)".to_string()
+            }
             Status::Done => {
                 done += 1;
                 "done".to_string()
@@ -64,12 +77,24 @@ pub fn render(spec: &Spec, out: &Path) -> String {
         spent,
         fmt_secs(spent)
     );
-    let _ = writeln!(s, "{}", estimate(spec, &states));
+    let copies = copyable.iter().filter(|&&c| c).count();
+    if copies > 0 {
+        let _ = writeln!(
+            s,
+            "{copies} cell(s) will be copied from {} (same settings; `[run] reuse`), not trained.",
+            sources
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    let _ = writeln!(s, "{}", estimate(spec, &states, &copyable));
     s
 }
 
 /// "About N core-seconds left" from the finished cells' per-step and per-evaluation costs.
-fn estimate(spec: &Spec, states: &[CellState]) -> String {
+fn estimate(spec: &Spec, states: &[CellState], copyable: &[bool]) -> String {
     let (mut train_s, mut train_steps, mut eval_s, mut evals) = (0.0, 0usize, 0.0, 0usize);
     for st in states {
         if let Some(t) = &st.train {
@@ -94,9 +119,10 @@ fn estimate(spec: &Spec, states: &[CellState]) -> String {
     };
     let n_variants = spec.eval_variants.len();
     let mut left = 0.0;
-    for (c, st) in spec.cells.iter().zip(states) {
+    for ((c, st), &copy) in spec.cells.iter().zip(states).zip(copyable) {
         let (steps_left, evals_left) = match &st.status {
             Status::Done => (0, 0),
+            _ if copy => (0, n_variants),
             Status::Training { step, steps, .. } => (steps.saturating_sub(*step), n_variants),
             Status::Evaluating { done, total } => (0, total - done),
             Status::Pending | Status::Stale => (c.train.steps, n_variants),
