@@ -25,7 +25,7 @@ while [ $# -gt 0 ]; do
 done
 
 PY="${CROSTA_PYTHON:-python3}"
-# Pins: DESIGN.md §7 (mplib 0.1.1 needs numpy<2).
+# Pins: docs/maniskill.md §3 (mplib 0.1.1 needs numpy<2).
 # h5py: `crosta dataset import-maniskill` (also a mani-skill dependency; pinned here explicitly).
 PINS=("mani-skill==3.0.1" "numpy<2" "safetensors" "torch" "h5py")
 STAMP="$VENV/.crosta-setup-stamp"
@@ -125,7 +125,7 @@ else
   echo "$VK_WANT" > "$VKDIR/.stamp"
 fi
 
-# --- --cpu-render: software Vulkan for camera observations (DESIGN.md §7) ---------------------
+# --- --cpu-render: software Vulkan for camera observations (docs/maniskill.md §4) --------------
 # Camera rendering on CPU needs a lavapipe with VK_KHR_external_semaphore_fd: Mesa from Debian's
 # trixie-backports, which needs trixie's glibc. Everything goes into a private prefix
 # ($CROSTA_CPU_RENDER_PREFIX, default: maniskill-cpu-render next to the venv) with `apt-get

@@ -5,7 +5,7 @@ use crate::error::{ModelError, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// Which policy architecture (DESIGN §4): STA Transformer or one of the five baselines.
+/// Which policy architecture (docs/architecture.md §4): STA Transformer or one of five baselines.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Arch {

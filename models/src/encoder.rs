@@ -1,5 +1,6 @@
-//! The shared observation encoder (DESIGN §4): proprio MLP → 1 token, exteroceptive MLP →
-//! `n_extero_tokens` tokens, per camera a stride-2 CNN → 4×4 = 16 tokens; N state tokens per step.
+//! The shared observation encoder (docs/architecture.md §4): proprio MLP → 1 token,
+//! exteroceptive MLP → `n_extero_tokens` tokens, per camera a stride-2 CNN → 4×4 = 16 tokens;
+//! N state tokens per step.
 //!
 //! Token order per step: `[proprio, extero…, camera 0 (16)…, camera 1 (16)…]`, plus a learned
 //! state-token embedding `encoder.state_emb` `[N,d]`, then RMSNorm `encoder.norm`. Temporal

@@ -121,7 +121,7 @@ impl EpisodeState {
 }
 
 /// STA state-transition weights of one env at its latest step: per layer `[H, |W|, N, N]`,
-/// block w (oldest first) = S_τ S_tᵀ with S_τ = s_τ + E_{t−τ} (DESIGN §3), unscaled.
+/// block w (oldest first) = S_τ S_tᵀ with S_τ = s_τ + E_{t−τ} (docs/sta.md §2), unscaled.
 pub type AttentionMaps = Vec<Tensor>;
 
 /// A manipulation policy: observations → one action value per joint (no tanh).

@@ -1,5 +1,6 @@
-//! The STA Transformer (`sta`, DESIGN §4) and its decoder twins `nohist` (k = 0) and `xattn`
-//! (standard windowed cross-attention, paper eq. 1): M = action_dim decoder tokens per step.
+//! The STA Transformer (`sta`, docs/architecture.md §4) and its decoder twins `nohist` (k = 0)
+//! and `xattn` (standard windowed cross-attention, paper eq. 1): M = action_dim decoder tokens
+//! per step.
 //!
 //! Per block (pre-norm): x += SelfAttn(RMSNorm₁ x) over the window's decoder tokens;
 //! x += Cross(RMSNorm₂ x, Z) with Z the window's state tokens; x += FFN(RMSNorm₃ x).
@@ -618,7 +619,7 @@ impl DecoderPolicy {
     }
 
     /// `[H,nwin,N,N]`: block w (oldest first) = S_w S_lastᵀ, S_w = s_w + E_{nwin−1−w}
-    /// (DESIGN §3: S_τ = s_τ + E_{t−τ}); `s_at(w, head, token, x)` reads s.
+    /// (docs/sta.md §2: S_τ = s_τ + E_{t−τ}); `s_at(w, head, token, x)` reads s.
     fn transition_maps(
         &self,
         e: &[f32],

@@ -10,7 +10,7 @@
 //! Step rows are one new step on a warm (full-window) cache. Ratios are to sta-prefix (crosta)
 //! of the same (mode, batch, k).
 //! sta-prefix rows (step and train) with k > 16 use the default lag clamp R = 16 (lags ≥ R share
-//! E_R, DESIGN §3; column "R"); k ≤ 16 and every other kernel, torch included, are exact.
+//! E_R, docs/sta.md §6; column "R"); k ≤ 16 and every other kernel, torch included, are exact.
 
 use crosta_core::attention::{
     default_lag_clamp, lag_rows, sta_backward_clamped, sta_forward_train_clamped,

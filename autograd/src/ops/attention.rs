@@ -190,13 +190,13 @@ impl Graph {
         )
     }
 
-    /// STA (paper eq. 2, DESIGN §3) over a sequence: q `[B,H,T,M,dk]`, k `[B,H,T,N,dk]`,
+    /// STA (paper eq. 2, docs/sta.md §2) over a sequence: q `[B,H,T,M,dk]`, k `[B,H,T,N,dk]`,
     /// s `[B,H,T,N,ds]`, lag embeddings e `[H,k+1,N,ds]`, v `[B,H,T,N,dv]` → `[B,H,T,M,dv]`.
     pub fn sta(&self, q: Var, k: Var, s: Var, e: Var, v: Var, history: usize) -> Var {
         self.sta_clamped(q, k, s, e, v, history, None)
     }
 
-    /// [`Graph::sta`] with a lag clamp R (DESIGN §3): lags ≥ R share E_R, so e needs only
+    /// [`Graph::sta`] with a lag clamp R (docs/sta.md §6): lags ≥ R share E_R, so e needs only
     /// min(R,k)+1 rows (`crosta_core::attention::lag_rows`); `None` is the exact formula.
     /// Matches `StaCache::with_lag_clamp` in step mode (training and inference agree).
     #[allow(clippy::too_many_arguments)]

@@ -1,7 +1,7 @@
 //! AVX-512 microkernels for the tiny per-head products of attention step mode (M ≈ 8 rows):
 //! register-tiled 8×32 FMA GEMM over a segmented inner dimension, vectorized exp / softmax.
 //!
-//! The lag term of STA (DESIGN §3, paper eq. 2), Σ_j A_{t−j} E_j, is one
+//! The lag term of STA (docs/sta.md §5, paper eq. 2), Σ_j A_{t−j} E_j, is one
 //! `[M, (k+1)N] × [(k+1)N, ds]` product here: the caller lays the A ring out as `[M][slot][N]`
 //! and passes a contiguous window of the (reversed, doubled) lag embeddings as the B operand.
 //! Every entry point has a scalar fallback used when the CPU lacks AVX-512F.

@@ -4,7 +4,7 @@
 //! Layout (every tensor row-major, one contiguous block per batch element × head):
 //! Q `[B,H,T,M,dk]`, K `[B,H,T,N,dk]`, s `[B,H,T,N,ds]`, V `[B,H,T,N,dv]`, lag embeddings
 //! E `[H,k+1,N,ds]` indexed by lag j = t − τ, output `[B,H,T,M,dv]`. The history window is
-//! W(t) = { max(0, t−k) ≤ τ ≤ t } (DESIGN §3).
+//! W(t) = { max(0, t−k) ≤ τ ≤ t } (docs/sta.md §1).
 //!
 //! STA normalizer: 1/√(dk·ds·k) with the configured k; k = 0 (only τ = t) uses 1/√(dk·ds),
 //! i.e. the normalizer is 1/√(dk·ds·max(k, 1)) — see [`sta_scale`].

@@ -57,7 +57,7 @@ pub struct StaStepConfig {
 }
 
 /// The default lag clamp for a history of `k` steps: `Some(16)` when k > 16, else `None`
-/// (k ≤ 16 keeps the paper's formula exactly; DESIGN §3).
+/// (k ≤ 16 keeps the paper's formula exactly; docs/sta.md §6).
 pub fn default_lag_clamp(k: usize) -> Option<usize> {
     (k > DEFAULT_LAG_CLAMP).then_some(DEFAULT_LAG_CLAMP)
 }
@@ -133,7 +133,7 @@ pub struct StaCache {
     e: Vec<f32>,
     rows: usize,
     /// Per head: E_{rc−1}, …, E_0 twice (`[H, 2·rc, N·ds]`): the lag-term B operand for ring
-    /// slot order is one contiguous window of it (DESIGN §3's (k+1)N × ds matrix).
+    /// slot order is one contiguous window of it (docs/sta.md §5: the (k+1)N × ds matrix).
     erev: Vec<f32>,
     scale: f32,
     cap: usize,
@@ -386,7 +386,7 @@ struct HeadIn<'a> {
     v: &'a [f32],
 }
 
-/// Prefix / Unbounded step of one (environment, head) with the AVX-512 kernels (DESIGN §3):
+/// Prefix / Unbounded step of one (environment, head) with the AVX-512 kernels (docs/sta.md §5):
 /// C_t = Σ_{τ∈W(t)} P_τ + Σ_{j<rc} A_{t−j} E_j [+ (Σ_{lags ≥ rc} A_τ) E_rc],
 /// score_t = scale · C_t S_tᵀ, out = softmax(score_t) V_t.
 #[allow(clippy::too_many_arguments)]

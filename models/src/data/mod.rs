@@ -1,5 +1,6 @@
-//! Demonstration datasets (DESIGN §6): a directory of `manifest.json` plus safetensors shards
-//! of whole episodes; the writer collectors use, the mmap reader, stats and training windows.
+//! Demonstration datasets (docs/data-format.md §2): a directory of `manifest.json` plus
+//! safetensors shards of whole episodes; the writer collectors use, the mmap reader, stats and
+//! training windows.
 //!
 //! Layout of a dataset directory:
 //! - `manifest.json` ([`Manifest`]): format version, task, backend, control mode, the full

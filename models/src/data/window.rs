@@ -1,5 +1,5 @@
-//! Training windows (DESIGN §5): every step of every episode is predicted from its own
-//! window of the L = 16 steps ending at it, left-padded at episode starts.
+//! Training windows (docs/data-format.md §3): every step of every episode is predicted from its
+//! own window of the L = 16 steps ending at it, left-padded at episode starts.
 //!
 //! Padding: a window ending at step t < L-1 covers only steps 0..=t; it is left-padded with
 //! `pad = L - len` slots. Padded slots carry validity 0 ([`WindowRef::valid_mask`]): they are
@@ -10,7 +10,7 @@ use crate::data::Dataset;
 use crate::error::{ModelError, Result};
 use crosta_core::rng::Rng;
 
-/// The window length of DESIGN §5.
+/// The window length L of docs/data-format.md §3.
 pub const DEFAULT_WINDOW_LEN: usize = 16;
 
 /// One window: steps `start..start+len` of episode `ep`, preceded by `pad` padded slots;

@@ -1,5 +1,5 @@
-//! The trainer (DESIGN §5): start-offset windows of L steps, masked MSE on clean steps,
-//! temporal masking, AdamW with clipping and schedules, data-parallel steps, checkpoints.
+//! The trainer (docs/data-format.md §3): start-offset windows of L steps, masked MSE on clean
+//! steps, temporal masking, AdamW with clipping and schedules, data-parallel steps, checkpoints.
 //!
 //! Layout: [`config`] (settings), [`sampler`] (windows, epoch order, temporal masks),
 //! [`batch`] (assembly), [`step`] (one data-parallel optimizer step, timing helpers),

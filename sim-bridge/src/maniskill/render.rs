@@ -1,6 +1,6 @@
 //! Camera observations on CPU: the software-Vulkan runtime that `tools/setup-maniskill.sh
 //! --cpu-render` installs into a private prefix (trixie-backports lavapipe + trixie's glibc,
-//! DESIGN.md §7), and running this process under it.
+//! docs/maniskill.md §4), and running this process under it.
 //!
 //! Python is embedded, so the whole process must run under the prefix's dynamic loader:
 //! `<prefix>/usr/lib/x86_64-linux-gnu/ld-linux-x86-64.so.2 --library-path <prefix>/usr/lib/x86_64-linux-gnu

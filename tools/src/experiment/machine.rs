@@ -1,5 +1,5 @@
 //! Where a result came from: the git commit of the working tree, the CPU model and the SIMD
-//! path the kernels take on it (recorded next to every number, DESIGN §9).
+//! path the kernels take on it (recorded next to every number, docs/architecture.md §6).
 
 use serde::{Deserialize, Serialize};
 
