@@ -118,7 +118,7 @@ else
     echo "lib/libdrm.so.2" > "$VKDIR/preload.txt"
     rm -rf "$APT"
     if ! smoke_test "$VKDIR"; then
-      echo "setup-maniskill: ManiSkill still fails to create StackCube-v1 with $VKDIR; see DESIGN.md §7" >&2
+      echo "setup-maniskill: ManiSkill still fails to create StackCube-v1 with $VKDIR; see docs/maniskill.md §3" >&2
       exit 5
     fi
   fi
@@ -197,7 +197,7 @@ PY
     printf '{"file_format_version": "1.0.1", "ICD": {"library_path": "%s", "api_version": "1.4.0"}}\n' "$LVP" > "$PREFIX/lvp_icd.json"
     rm -rf "$APT"
     if ! render_smoke_test; then
-      echo "setup-maniskill: StackCube-v1 with rgb observations fails under $PREFIX; see DESIGN.md §7" >&2
+      echo "setup-maniskill: StackCube-v1 with rgb observations fails under $PREFIX; see docs/maniskill.md §4" >&2
       exit 6
     fi
     echo "$RENDER_WANT" > "$PREFIX/.stamp"
