@@ -51,8 +51,8 @@ pub fn py_error(py: Python<'_>, context: &str, err: &PyErr) -> SimError {
 }
 
 /// The bridge module, activating `venv` on first use in this process (later venvs are ignored:
-/// one interpreter, one venv per process). Checks that the loaded libpython's `major.minor`
-/// matches the venv's, since its compiled packages are built for that ABI.
+/// one interpreter, one venv per process). Checks that the loaded libpython is the release
+/// the venv was made by, since its stdlib extension modules and packages are built for it.
 pub fn bridge<'py>(py: Python<'py>, venv: &VenvInfo) -> Result<Bound<'py, PyModule>, SimError> {
     let module = BRIDGE.get_or_init(py, || activate(py, venv));
     match module {
@@ -80,14 +80,15 @@ fn activate(py: Python<'_>, venv: &VenvInfo) -> Result<Py<PyModule>, String> {
         )
         .and_then(|v| v.extract())
         .map_err(|e| to_string("activating the venv", e))?;
-    let loaded: String = version.split('.').take(2).collect::<Vec<_>>().join(".");
-    if loaded != venv.python_version {
+    if version != venv.python_release {
         return Err(format!(
-            "embedded Python is {version} but the venv at {} was made by Python {}; rebuild with \
-             PYO3_PYTHON set to a Python {} or recreate the venv with tools/setup-maniskill.sh",
+            "embedded Python is {version} but the venv at {} was made by Python {}: the stdlib \
+             extension modules of one release need not load in another (e.g. `_ssl`). Rebuild \
+             crosta with PYO3_PYTHON set to that Python (its build records the libpython \
+             directory as an rpath), run with LD_LIBRARY_PATH set to that Python's lib \
+             directory, or recreate the venv with tools/setup-maniskill.sh",
             venv.root.display(),
-            venv.python_version,
-            venv.python_version
+            venv.python_release
         ));
     }
     Ok(module.unbind())

@@ -184,7 +184,26 @@ fn maniskill_venv_without_mani_skill_is_rejected() {
     std::fs::create_dir_all(dir.path().join("lib/python3.11/site-packages/mani_skill")).unwrap();
     let v = inspect_venv(dir.path()).unwrap();
     assert_eq!(v.python_version, "3.11");
+    assert_eq!(v.python_release, "3.11.7");
     assert_eq!(v.vulkan_dir, None);
+}
+
+/// The embedded interpreter is the venv's release, so stdlib extension modules load (a binary
+/// that picked up another libpython 3.11.x from the loader's path failed on `import ssl`).
+#[test]
+fn maniskill_embedded_python_loads_stdlib_extension_modules() {
+    let Some(venv) = venv_or_skip("maniskill_embedded_python_loads_stdlib_extension_modules")
+    else {
+        return;
+    };
+    python::with_python(|py| {
+        python::bridge(py, &venv).unwrap();
+        for m in ["ssl", "_ssl", "ctypes", "sqlite3", "lzma"] {
+            if let Err(e) = py.import(m) {
+                panic!("{}", python::py_error(py, &format!("import {m}"), &e));
+            }
+        }
+    });
 }
 
 /// Steps/s of StackCube-v1 with random actions (run with `--ignored --nocapture`).

@@ -14,6 +14,9 @@ pub struct VenvInfo {
     pub root: PathBuf,
     /// `major.minor` of the interpreter that created it (from `pyvenv.cfg`).
     pub python_version: String,
+    /// Its full `major.minor.patch` (the embedded interpreter must be the same release: the
+    /// venv's stdlib extension modules are built for it).
+    pub python_release: String,
     /// Its `lib/pythonX.Y/site-packages`.
     pub site_packages: PathBuf,
     /// Private Vulkan driver installed by the setup script (`<root>/vulkan`), if present.
@@ -55,6 +58,7 @@ pub fn inspect_venv(root: &Path) -> Result<VenvInfo> {
     Ok(VenvInfo {
         root: root.to_path_buf(),
         python_version: major_minor,
+        python_release: version.split('.').take(3).collect::<Vec<_>>().join("."),
         site_packages,
         vulkan_dir: vulkan.join("lvp_icd.json").is_file().then_some(vulkan),
     })
