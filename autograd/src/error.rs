@@ -4,10 +4,12 @@
 #[derive(Debug, thiserror::Error)]
 pub enum AutogradError {
     /// A file could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {cause}")]
     Io {
         path: String,
-        source: std::io::Error,
+        /// The underlying error (in the message, deliberately not a `source()`: `anyhow`'s
+        /// `{:#}` would print it twice).
+        cause: std::io::Error,
     },
     /// A safetensors file that cannot be parsed (truncated, corrupt header, …).
     #[error("{path}: not a valid safetensors file: {detail}")]

@@ -30,10 +30,10 @@ fn pstr(path: &Path) -> String {
     path.display().to_string()
 }
 
-fn io_err(path: &Path, source: std::io::Error) -> AutogradError {
+fn io_err(path: &Path, cause: std::io::Error) -> AutogradError {
     AutogradError::Io {
         path: pstr(path),
-        source,
+        cause,
     }
 }
 

@@ -66,12 +66,50 @@ fn meta_parse<T: std::str::FromStr>(
     })
 }
 
+/// Checks a hyper-parameter read from a checkpoint: finite and inside `range` (described as
+/// `what` in the error, e.g. "in [0, 1)").
+fn check_hyper(
+    file: &SafeFile,
+    key: &str,
+    v: f32,
+    ok: impl Fn(f32) -> bool,
+    what: &str,
+) -> Result<()> {
+    if v.is_finite() && ok(v) {
+        Ok(())
+    } else {
+        Err(state_err(
+            file,
+            format!("metadata '{key}' = {v}, expected a finite number {what}"),
+        ))
+    }
+}
+
+/// Checks a loaded state tensor: every value finite, and ≥ 0 when `nonneg` (second moments).
+fn check_state_tensor(file: &SafeFile, name: &str, t: &Tensor, nonneg: bool) -> Result<()> {
+    let bad = t
+        .data()
+        .iter()
+        .position(|&x| !x.is_finite() || (nonneg && x < 0.0));
+    match bad {
+        None => Ok(()),
+        Some(i) => Err(state_err(
+            file,
+            format!(
+                "tensor '{name}' element {i} is {}, expected a finite number{}",
+                t.data()[i],
+                if nonneg { " ≥ 0" } else { "" }
+            ),
+        )),
+    }
+}
+
 fn check_kind(file: &SafeFile, m: &BTreeMap<String, String>, kind: &str) -> Result<()> {
     let found = meta_get(file, m, "optim.type")?;
     if found != kind {
         return Err(state_err(
             file,
-            format!("the file holds '{found}' state, the optimizer is '{kind}'"),
+            format!("metadata 'optim.type' is '{found}', the optimizer is '{kind}'"),
         ));
     }
     Ok(())
@@ -84,7 +122,7 @@ fn read_slots(
     store: &ParamStore,
     slots: &[&str],
 ) -> Result<Vec<Option<Vec<Tensor>>>> {
-    let mut out = Vec::with_capacity(store.len());
+    let mut out = Vec::new();
     let mut known = std::collections::BTreeSet::new();
     for (_, p) in store.iter() {
         let names: Vec<String> = slots
@@ -335,8 +373,33 @@ impl Optimizer for AdamW {
                 path: pstr(file),
                 detail: format!("key 'optim.param_steps' is not a JSON map of counts: {e}"),
             })?;
+        check_hyper(file, "optim.lr", lr, |v| v >= 0.0, "≥ 0")?;
+        check_hyper(
+            file,
+            "optim.beta1",
+            b1,
+            |v| (0.0..1.0).contains(&v),
+            "in [0, 1)",
+        )?;
+        check_hyper(
+            file,
+            "optim.beta2",
+            b2,
+            |v| (0.0..1.0).contains(&v),
+            "in [0, 1)",
+        )?;
+        check_hyper(file, "optim.eps", eps, |v| v > 0.0, "> 0")?;
+        check_hyper(file, "optim.weight_decay", wd, |v| v >= 0.0, "≥ 0")?;
+        if let Some((name, &s)) = param_steps.iter().find(|(_, &s)| s == 0 || s > steps) {
+            return Err(state_err(
+                file,
+                format!(
+                    "metadata 'optim.param_steps' gives '{name}' {s} steps, expected 1..={steps} (optim.step)"
+                ),
+            ));
+        }
         let slots = read_slots(file, store, &["exp_avg", "exp_avg_sq"])?;
-        let mut state = Vec::with_capacity(store.len());
+        let mut state = Vec::new();
         for ((_, p), s) in store.iter().zip(slots) {
             let step = param_steps.get(&p.name).copied();
             match (s, step) {
@@ -344,6 +407,9 @@ impl Optimizer for AdamW {
                 (Some(mut ts), Some(step)) => {
                     let exp_avg_sq = ts.pop().expect("two slots");
                     let exp_avg = ts.pop().expect("two slots");
+                    let name = |slot: &str| format!("{OPTIM_PREFIX}{slot}.{}", p.name);
+                    check_state_tensor(file, &name("exp_avg"), &exp_avg, false)?;
+                    check_state_tensor(file, &name("exp_avg_sq"), &exp_avg_sq, true)?;
                     state.push(Some(AdamState {
                         step,
                         exp_avg,
@@ -506,7 +572,22 @@ impl Optimizer for Sgd {
         let lr: f32 = meta_parse(file, &m, "optim.lr")?;
         let mom: f32 = meta_parse(file, &m, "optim.momentum")?;
         let wd: f32 = meta_parse(file, &m, "optim.weight_decay")?;
+        check_hyper(file, "optim.lr", lr, |v| v >= 0.0, "≥ 0")?;
+        check_hyper(
+            file,
+            "optim.momentum",
+            mom,
+            |v| (0.0..1.0).contains(&v),
+            "in [0, 1)",
+        )?;
+        check_hyper(file, "optim.weight_decay", wd, |v| v >= 0.0, "≥ 0")?;
         let slots = read_slots(file, store, &["momentum_buffer"])?;
+        for ((_, p), s) in store.iter().zip(&slots) {
+            if let Some(b) = s.as_ref().and_then(|v| v.first()) {
+                let name = format!("{OPTIM_PREFIX}momentum_buffer.{}", p.name);
+                check_state_tensor(file, &name, b, false)?;
+            }
+        }
         self.bufs = slots
             .into_iter()
             .map(|s| s.and_then(|mut v| v.pop()))
@@ -1008,5 +1089,120 @@ mod tests {
         s.save(&q, &BTreeMap::new()).unwrap();
         let e = load_checkpoint(&q, &mut fresh, &mut AdamW::new(0.1)).unwrap_err();
         assert!(e.to_string().contains("optim.type"), "{e}");
+    }
+
+    #[test]
+    fn optim_load_validates_state() {
+        let d = tempfile::tempdir().unwrap();
+        let path = d.path().join("ckpt.safetensors");
+        let mut s = store_with(&init());
+        let mut adam = AdamW::new(0.01);
+        for step in 0..3 {
+            set_grads(&mut s, step);
+            adam.step(&mut s);
+        }
+        save_checkpoint(&path, &s, &adam, &BTreeMap::new()).unwrap();
+        let file = SafeFile::open(&path).unwrap();
+        let meta = file.metadata();
+        let tensors: Vec<(String, Tensor)> = file
+            .names()
+            .iter()
+            .map(|n| (n.clone(), file.f32(n).unwrap()))
+            .collect();
+        drop(file);
+        // (what to change, a needle of the error)
+        type Edit = Box<dyn Fn(&mut BTreeMap<String, String>, &mut Vec<(String, Tensor)>)>;
+        let set = |k: &'static str, v: &'static str| -> Edit {
+            Box::new(move |m, _| {
+                m.insert(k.into(), v.into());
+            })
+        };
+        let cases: Vec<(Edit, &str)> = vec![
+            (set("optim.beta1", "1.5"), "optim.beta1"),
+            (set("optim.beta2", "1"), "optim.beta2"),
+            (set("optim.eps", "-1"), "optim.eps"),
+            (set("optim.eps", "0"), "optim.eps"),
+            (set("optim.lr", "NaN"), "optim.lr"),
+            (set("optim.weight_decay", "-inf"), "optim.weight_decay"),
+            (
+                set(
+                    "optim.param_steps",
+                    r#"{"p0": 18446744073709551615, "p1": 3}"#,
+                ),
+                "param_steps",
+            ),
+            (
+                set("optim.param_steps", r#"{"p0": 4, "p1": 3}"#),
+                "param_steps",
+            ),
+            (
+                set("optim.param_steps", r#"{"p0": 0, "p1": 3}"#),
+                "param_steps",
+            ),
+            (
+                Box::new(|_, t| {
+                    let v = &mut t
+                        .iter_mut()
+                        .find(|(n, _)| n == "optim.exp_avg_sq.p0")
+                        .unwrap()
+                        .1;
+                    v.data_mut()[2] = -v.data()[2] - 1e-6;
+                }),
+                "optim.exp_avg_sq.p0",
+            ),
+            (
+                Box::new(|_, t| {
+                    let v = &mut t
+                        .iter_mut()
+                        .find(|(n, _)| n == "optim.exp_avg.p1")
+                        .unwrap()
+                        .1;
+                    v.data_mut()[0] = f32::NAN;
+                }),
+                "optim.exp_avg.p1",
+            ),
+        ];
+        for (i, (edit, needle)) in cases.iter().enumerate() {
+            let (mut m, mut t) = (meta.clone(), tensors.clone());
+            edit(&mut m, &mut t);
+            let mut w = SafeWriter::new().metadata(&m);
+            for (n, x) in &t {
+                w.add(n.clone(), TensorEntry::F32(x));
+            }
+            let p = d.path().join(format!("bad{i}.safetensors"));
+            w.write_atomic(&p).unwrap();
+            let mut fresh = store_with(&init());
+            let mut opt = AdamW::new(0.01);
+            let e = load_checkpoint(&p, &mut fresh, &mut opt)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(needle), "case {i}: {e}");
+            assert_eq!(
+                fresh.value(ParamId(0)),
+                &init()[0],
+                "case {i}: store changed"
+            );
+        }
+        // SGD: momentum in [0, 1), finite buffers.
+        let mut sgd = Sgd::new(0.1).with_momentum(0.9);
+        set_grads(&mut s, 0);
+        sgd.step(&mut s);
+        save_checkpoint(&path, &s, &sgd, &BTreeMap::new()).unwrap();
+        let f = SafeFile::open(&path).unwrap();
+        let mut m = f.metadata();
+        m.insert("optim.momentum".into(), "1.5".into());
+        let t: Vec<(String, Tensor)> = f
+            .names()
+            .iter()
+            .map(|n| (n.clone(), f.f32(n).unwrap()))
+            .collect();
+        let mut w = SafeWriter::new().metadata(&m);
+        for (n, x) in &t {
+            w.add(n.clone(), TensorEntry::F32(x));
+        }
+        let p = d.path().join("sgd.safetensors");
+        w.write_atomic(&p).unwrap();
+        let e = load_checkpoint(&p, &mut store_with(&init()), &mut Sgd::new(0.1)).unwrap_err();
+        assert!(e.to_string().contains("optim.momentum"), "{e}");
     }
 }

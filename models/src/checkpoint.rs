@@ -11,10 +11,11 @@
 
 use crate::config::ModelConfig;
 use crate::error::{pstr, ModelError, Result};
+use crate::limits::check_param_count;
 use crate::normalize::{Normalizer, NORMALIZER_PREFIX};
 use crate::normalized_policy::NormalizedPolicy;
 use crate::policy::{build_policy, Policy};
-use crosta_autograd::{SafeFile, SafeWriter};
+use crosta_autograd::{SafeFile, SafeWriter, OPTIM_PREFIX};
 use crosta_core::{EnvSpec, Tensor};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -42,6 +43,12 @@ pub fn save_policy(
             detail: format!("key '{k}' is reserved by the checkpoint format"),
         });
     }
+    if let Some(bad) = first_non_finite(policy) {
+        return Err(ModelError::Checkpoint {
+            path: pstr(path),
+            detail: format!("not written: {bad}"),
+        });
+    }
     let spec = serde_json::to_string(policy.spec()).expect("EnvSpec serializes");
     let mut w = SafeWriter::new()
         .metadata(extra_meta)
@@ -58,6 +65,26 @@ pub fn save_policy(
     }
     w.write_atomic(path)?;
     Ok(())
+}
+
+/// The first non-finite value among `tensors`, described ("tensor 'x' element 3 is NaN").
+pub(crate) fn first_non_finite_in<'a>(
+    tensors: impl IntoIterator<Item = (&'a str, &'a Tensor)>,
+) -> Option<String> {
+    tensors.into_iter().find_map(|(name, t)| {
+        let i = t.data().iter().position(|x| !x.is_finite())?;
+        Some(format!("tensor '{name}' element {i} is {}", t.data()[i]))
+    })
+}
+
+/// The first non-finite parameter or normalizer value of `policy` (None: all finite).
+pub(crate) fn first_non_finite(policy: &dyn Policy) -> Option<String> {
+    let norm = normalizer_tensors(policy);
+    let params = policy
+        .params()
+        .iter()
+        .map(|(_, p)| (p.name.as_str(), &*p.value));
+    first_non_finite_in(params.chain(norm.iter().map(|(n, t)| (n.as_str(), t))))
 }
 
 /// The `normalizer.*` tensors of `policy` (none without a normalizer).
@@ -98,11 +125,49 @@ pub fn read_policy_meta(
     }
     let cfg = ModelConfig::from_json(get("config")?, &format!("{path}: metadata 'config'"))?;
     let spec: EnvSpec =
-        serde_json::from_str(get("env_spec")?).map_err(|e| ModelError::Checkpoint {
+        crate::json_object::parse(get("env_spec")?).map_err(|e| ModelError::Checkpoint {
             path: path.clone(),
             detail: format!("metadata 'env_spec' is not a valid env spec: {e}"),
         })?;
+    crate::policy::validate_spec(&spec).map_err(|e| ModelError::Checkpoint {
+        path: path.clone(),
+        detail: format!("metadata 'env_spec': {e}"),
+    })?;
     Ok((cfg, spec, meta))
+}
+
+/// Checks, before any model is built, that the parameter tensors of `file` (all but the
+/// optimizer's and the normalizer's) hold exactly the values `cfg` and `spec` imply
+/// ([`param_count`]), and that this count is within [`crate::limits::MAX_PARAMS`].
+fn check_param_values(file: &SafeFile, cfg: &ModelConfig, spec: &EnvSpec) -> Result<()> {
+    let path = pstr(file.path());
+    let expected = check_param_count(cfg, spec).map_err(|detail| ModelError::Checkpoint {
+        path: path.clone(),
+        detail: format!("metadata 'config': {detail}"),
+    })?;
+    let mut found: u128 = 0;
+    for name in file.names() {
+        if name.starts_with(OPTIM_PREFIX) || name.starts_with(NORMALIZER_PREFIX) {
+            continue;
+        }
+        found += file
+            .shape(&name)?
+            .iter()
+            .map(|&s| s as u128)
+            .product::<u128>();
+    }
+    if found != expected {
+        return Err(ModelError::Checkpoint {
+            path,
+            detail: format!(
+                "metadata 'config' ({} d_model {}, n_layers {}) and 'env_spec' imply {expected} parameter values, but the file's tensors hold {found}",
+                cfg.arch.name(),
+                cfg.d_model,
+                cfg.n_layers
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// Loads a policy saved by [`save_policy`] (wrapped in its normalizer when it has one).
@@ -119,6 +184,7 @@ pub(crate) fn policy_from(
     cfg: &ModelConfig,
     spec: &EnvSpec,
 ) -> Result<Box<dyn Policy>> {
+    check_param_values(file, cfg, spec)?;
     let mut policy = build_policy(cfg, spec, 0).map_err(|e| ModelError::Checkpoint {
         path: pstr(file.path()),
         detail: format!("cannot build the model it describes: {e}"),

@@ -253,6 +253,9 @@ impl ModelConfig {
                 return err(f, "must be ≥ 1, found 0".into());
             }
         }
+        if let Err((f, detail)) = crate::limits::check_model_config(self) {
+            return err(&f, detail);
+        }
         if !self.d_model.is_multiple_of(self.n_heads) {
             return err(
                 "n_heads",
@@ -266,15 +269,6 @@ impl ModelConfig {
             return err(
                 "tcn_kernel",
                 format!("must be ≥ 2, found {}", self.tcn_kernel),
-            );
-        }
-        if self.history > 4096 {
-            return err("history", format!("must be ≤ 4096, found {}", self.history));
-        }
-        if self.temporal_layers > 16 {
-            return err(
-                "temporal_layers",
-                format!("must be ≤ 16, found {}", self.temporal_layers),
             );
         }
         if self.arch == Arch::Nohist && self.history != 0 {
@@ -298,10 +292,10 @@ impl ModelConfig {
 
     /// Parses and validates the JSON written by [`ModelConfig::to_json`].
     pub fn from_json(s: &str, context: &str) -> Result<ModelConfig> {
-        let c: ModelConfig = serde_json::from_str(s).map_err(|e| ModelError::Config {
+        let c: ModelConfig = crate::json_object::parse(s).map_err(|detail| ModelError::Config {
             context: context.into(),
             field: "config".into(),
-            detail: e.to_string(),
+            detail,
         })?;
         c.validate(context)?;
         Ok(c)

@@ -6,9 +6,12 @@ pub mod error;
 
 pub use error::{ModelError, Result};
 
+pub mod atomic_file;
 pub mod checkpoint;
 pub mod config;
 pub mod encoder;
+pub mod json_object;
+pub mod limits;
 mod nn;
 pub mod normalize;
 pub mod normalized_policy;

@@ -158,6 +158,11 @@ pub fn build_policy(cfg: &ModelConfig, spec: &EnvSpec, seed: u64) -> Result<Box<
     let cfg = cfg.clone().normalized();
     cfg.validate("model config")?;
     validate_spec(spec)?;
+    crate::limits::check_param_count(&cfg, spec).map_err(|detail| ModelError::Config {
+        context: "model config".into(),
+        field: "(all sizes)".into(),
+        detail,
+    })?;
     Ok(match cfg.arch {
         Arch::Sta | Arch::Nohist | Arch::Xattn => Box::new(crate::transformer::DecoderPolicy::new(
             cfg,
@@ -173,7 +178,8 @@ pub fn build_policy(cfg: &ModelConfig, spec: &EnvSpec, seed: u64) -> Result<Box<
     })
 }
 
-fn validate_spec(spec: &EnvSpec) -> Result<()> {
+/// Checks `spec` (dimensions ≥ 1 where required, sizes within [`crate::limits`]).
+pub fn validate_spec(spec: &EnvSpec) -> Result<()> {
     let bad = |field: &str, detail: String| {
         Err(ModelError::Config {
             context: format!("env spec '{}'", spec.task),
@@ -187,7 +193,7 @@ fn validate_spec(spec: &EnvSpec) -> Result<()> {
     if spec.action_dim == 0 {
         return bad("action_dim", "must be ≥ 1, found 0".into());
     }
-    Ok(())
+    crate::limits::check_spec(spec).or_else(|(f, d)| bad(&f, d))
 }
 
 fn input_err(field: &str, expected: impl Into<String>, found: impl Into<String>) -> ModelError {

@@ -44,9 +44,9 @@ pub struct Args {
     /// Camera image side in pixels.
     #[arg(long, default_value_t = 64, value_name = "PX")]
     image_size: usize,
-    /// Episodes per shard file.
-    #[arg(long, default_value_t = 50, value_name = "N")]
-    episodes_per_shard: usize,
+    /// Episodes per shard file [default: 50; with --resume: the dataset's, which it must equal].
+    #[arg(long, value_name = "N")]
+    episodes_per_shard: Option<usize>,
     /// Continue an interrupted collection in DIR (same settings required).
     #[arg(long)]
     resume: bool,
@@ -130,15 +130,48 @@ pub fn run(a: Args) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes: expected at least 1");
     }
+    if a.threads == 0 {
+        bail!("--threads: expected at least 1, found 0");
+    }
+    use crosta_models::limits::{check, MAX_EPISODES, MAX_EPISODE_STEPS, MAX_IMAGE_SIDE};
+    for (flag, v, max) in [
+        ("--episodes", a.episodes, MAX_EPISODES),
+        ("--threads", a.threads, crosta_models::limits::MAX_THREADS),
+        ("--image-size", a.image_size, MAX_IMAGE_SIDE),
+        (
+            "--episodes-per-shard",
+            a.episodes_per_shard.unwrap_or(0),
+            MAX_EPISODES,
+        ),
+        ("--max-steps", a.max_steps.unwrap_or(0), MAX_EPISODE_STEPS),
+    ] {
+        check(flag, v, max).map_err(anyhow::Error::msg)?;
+    }
+    let episodes_per_shard = match (a.resume, a.episodes_per_shard) {
+        (true, given) => {
+            let m = crosta_models::data::Manifest::load(&a.out).with_context(|| {
+                format!("--resume: {} is not a dataset to continue", a.out.display())
+            })?;
+            if let Some(n) = given.filter(|&n| n != m.episodes_per_shard) {
+                bail!(
+                    "--episodes-per-shard {n}: the dataset in {} was collected with {}; a resumed collection keeps it (leave the flag out)",
+                    a.out.display(),
+                    m.episodes_per_shard
+                );
+            }
+            m.episodes_per_shard
+        }
+        (false, given) => given.unwrap_or(50),
+    };
     let opts = CollectOptions {
         episodes: a.episodes,
         seed: a.seed,
         perturb: perturb_config(&a)?,
         camera: a.camera,
         image_size: a.image_size,
-        episodes_per_shard: a.episodes_per_shard,
+        episodes_per_shard,
         resume: a.resume,
-        threads: a.threads.max(1),
+        threads: a.threads,
         max_episode_steps: a.max_steps,
     };
     if a.max_steps == Some(0) {

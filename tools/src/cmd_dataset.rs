@@ -42,6 +42,7 @@ pub fn run(cmd: &DatasetCmd) -> anyhow::Result<()> {
         } => import_maniskill(file, out, *episodes_per_shard),
         DatasetCmd::Stats { dir, json } => {
             let ds = Dataset::open(dir)?;
+            ds.check_all_finite()?;
             let stats = DatasetStats::of(&ds);
             if *json {
                 println!("{}", serde_json::to_string_pretty(&stats.to_json())?);

@@ -67,6 +67,20 @@ pub fn run(a: Args) -> Result<()> {
     if a.seeds.is_empty() {
         bail!("--seeds: expected at least one seed");
     }
+    use crosta_models::limits::{check, MAX_ENVS, MAX_EPISODES, MAX_EPISODE_STEPS, MAX_HISTORY};
+    let max_steps = a.max_steps.unwrap_or(0);
+    for (flag, v, max) in [
+        ("--episodes", a.episodes, MAX_EPISODES),
+        ("--num-envs", a.num_envs, MAX_ENVS),
+        ("--seeds (count)", a.seeds.len(), 10_000),
+        ("--max-steps", max_steps, MAX_EPISODE_STEPS),
+        ("--history", a.history.unwrap_or(0), MAX_HISTORY),
+    ] {
+        check(flag, v, max).map_err(anyhow::Error::msg)?;
+    }
+    if a.num_envs == 0 || a.episodes == 0 {
+        bail!("--episodes and --num-envs: expected at least 1");
+    }
     let step_mode = parse_step_mode(&a.step_mode).context("--step-mode")?;
     if a.bf16 && step_mode != crosta_models::StepMode::Cached {
         anyhow::bail!("--bf16 applies to cached steps only; add --step-mode cached");
@@ -126,7 +140,7 @@ pub fn run(a: Args) -> Result<()> {
     );
     if let Some(path) = &a.json {
         let text = serde_json::to_string_pretty(&r)?;
-        std::fs::write(path, text)
+        crosta_models::atomic_file::write_atomic(path, text.as_bytes())
             .with_context(|| format!("--json: cannot write {}", path.display()))?;
         println!("report written to {}", path.display());
     }

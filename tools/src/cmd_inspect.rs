@@ -80,7 +80,8 @@ pub fn run(a: &Args) -> Result<()> {
         }));
     }
     if let Some(path) = &a.json {
-        std::fs::write(path, serde_json::to_string_pretty(&rows)? + "\n")
+        let text = serde_json::to_string_pretty(&rows)? + "\n";
+        crosta_models::atomic_file::write_atomic(path, text.as_bytes())
             .with_context(|| format!("--json: writing {}", path.display()))?;
     }
     Ok(())

@@ -2,6 +2,7 @@
 //! metrics.jsonl, curves.png, summary.json); `--resume` continues a run exactly.
 
 use anyhow::{bail, Context};
+use crosta_models::atomic_file::write_atomic;
 use crosta_models::data::Dataset;
 use crosta_models::train::{TrainConfig, TrainSummary, Trainer, ValFn};
 use crosta_models::{build_policy, Arch, ModelConfig};
@@ -170,6 +171,9 @@ pub fn run_with_validation(
     args: &TrainArgs,
     val: Option<ValFn<'_>>,
 ) -> anyhow::Result<TrainSummary> {
+    if args.threads == Some(0) {
+        bail!("--threads: expected at least 1, found 0 (leave it out for the rayon pool size)");
+    }
     let ds = Dataset::open(&args.data)?;
     let mut trainer = if args.resume {
         let refused = args.config_flags();
@@ -217,8 +221,8 @@ pub fn run_with_validation(
         "dataset": args.data.display().to_string(),
     });
     let path = args.out.join("summary.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&json)? + "\n")
-        .with_context(|| format!("writing {}", path.display()))?;
+    let text = serde_json::to_string_pretty(&json)? + "\n";
+    write_atomic(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
     println!(
         "trained {} steps in {:.1} s ({:.2} steps/s), final loss {:.5}; run in {}",
         summary.steps,

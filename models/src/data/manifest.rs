@@ -4,13 +4,13 @@
 use crate::error::{io_err, pstr, ModelError, Result};
 use crosta_core::EnvSpec;
 use serde::{Deserialize, Serialize};
-use std::fs::File;
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// File name of the manifest inside a dataset directory.
 pub const MANIFEST_FILE: &str = "manifest.json";
+
+/// Largest `manifest.json` read (a million shard entries are ~150 MB).
+pub const MAX_MANIFEST_BYTES: u64 = 512 << 20;
 
 /// Dataset format version written by this code; readers reject other versions.
 pub const FORMAT_VERSION: u32 = 1;
@@ -85,11 +85,23 @@ impl Manifest {
     /// Reads and validates `<dir>/manifest.json` (see [`Manifest::validate`]).
     pub fn load(dir: &Path) -> Result<Manifest> {
         let path = Manifest::path_in(dir);
+        let size = std::fs::metadata(&path)
+            .map_err(|e| io_err(&path, e))?
+            .len();
+        if size > MAX_MANIFEST_BYTES {
+            return Err(ModelError::Manifest {
+                path: pstr(&path),
+                detail: format!(
+                    "file is {size} bytes, above the limit of {MAX_MANIFEST_BYTES} bytes"
+                ),
+            });
+        }
         let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
-        let m: Manifest = serde_json::from_str(&text).map_err(|e| ModelError::Manifest {
-            path: pstr(&path),
-            detail: e.to_string(),
-        })?;
+        let m: Manifest =
+            crate::json_object::parse(&text).map_err(|detail| ModelError::Manifest {
+                path: pstr(&path),
+                detail,
+            })?;
         m.validate(&path)?;
         Ok(m)
     }
@@ -120,6 +132,17 @@ impl Manifest {
         if self.episodes_per_shard == 0 {
             return Err(err("episodes_per_shard is 0, expected >= 1".into()));
         }
+        use crate::limits::{check, MAX_DATASET_STEPS, MAX_EPISODES, MAX_SHARDS};
+        for (field, v, max) in [
+            ("episodes_per_shard", self.episodes_per_shard, MAX_EPISODES),
+            ("episode_count", self.episode_count, MAX_EPISODES),
+            ("step_count", self.step_count, MAX_DATASET_STEPS),
+            ("shards (entries)", self.shards.len(), MAX_SHARDS),
+        ] {
+            check(field, v, max).map_err(err)?;
+        }
+        crate::policy::validate_spec(&self.spec).map_err(|e| err(format!("spec: {e}")))?;
+        let mut files = std::collections::HashSet::new();
         let (mut eps, mut steps) = (0usize, 0usize);
         for (k, s) in self.shards.iter().enumerate() {
             if s.file.is_empty() || s.file.contains(['/', '\\']) || s.file.starts_with('.') {
@@ -128,7 +151,7 @@ impl Manifest {
                     s.file
                 )));
             }
-            if self.shards[..k].iter().any(|o| o.file == s.file) {
+            if !files.insert(s.file.as_str()) {
                 return Err(err(format!("shard file '{}' is listed twice", s.file)));
             }
             if s.first_episode != eps {
@@ -140,8 +163,15 @@ impl Manifest {
             if s.episode_count == 0 {
                 return Err(err(format!("shard {k} ({}): holds no episodes", s.file)));
             }
-            eps += s.episode_count;
-            steps += s.step_count;
+            // Checked sums: the totals are compared below, but a hostile entry must not wrap.
+            eps = eps.saturating_add(s.episode_count);
+            steps = steps.saturating_add(s.step_count);
+            if eps > MAX_EPISODES || steps > MAX_DATASET_STEPS {
+                return Err(err(format!(
+                    "shard {k} ({}): the shards up to here hold {eps} episodes / {steps} steps, above the limits {MAX_EPISODES} / {MAX_DATASET_STEPS} (crosta_models::limits)",
+                    s.file
+                )));
+            }
         }
         if eps != self.episode_count {
             return Err(err(format!(
@@ -166,23 +196,6 @@ impl Manifest {
             detail: format!("cannot encode: {e}"),
         })?;
         text.push('\n');
-        static COUNTER: AtomicUsize = AtomicUsize::new(0);
-        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-        let tmp = dir.join(format!("{MANIFEST_FILE}.tmp-{}-{n}", std::process::id()));
-        let res = (|| -> std::io::Result<()> {
-            let mut f = File::create(&tmp)?;
-            f.write_all(text.as_bytes())?;
-            f.sync_all()?;
-            drop(f);
-            std::fs::rename(&tmp, &path)
-        })();
-        if let Err(e) = res {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(io_err(&path, e));
-        }
-        if let Ok(d) = File::open(dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
+        crate::atomic_file::write_atomic(&path, text.as_bytes()).map_err(|e| io_err(&path, e))
     }
 }

@@ -108,8 +108,9 @@ impl Dataset {
         let manifest = Manifest::load(&dir)?;
         let mpath = pstr(&Manifest::path_in(&dir));
         let spec = &manifest.spec;
-        let mut shards = Vec::with_capacity(manifest.shards.len());
-        let mut episodes = Vec::with_capacity(manifest.episode_count);
+        // Grown as shards validate: no capacity from the manifest's (untrusted) counts.
+        let mut shards = Vec::new();
+        let mut episodes = Vec::new();
         for (k, entry) in manifest.shards.iter().enumerate() {
             let path = dir.join(&entry.file);
             if !path.is_file() {
@@ -143,9 +144,9 @@ impl Dataset {
                     &path,
                     format!(
                         "holds episodes {first}..{}, but {mpath} lists {}..{} for it",
-                        first + count,
+                        first.saturating_add(count),
                         entry.first_episode,
-                        entry.first_episode + entry.episode_count
+                        entry.first_episode.saturating_add(entry.episode_count)
                     ),
                 ));
             }
@@ -299,6 +300,42 @@ impl Dataset {
             clean: file.u8(&tensor_name(i, "clean"))?.into_data(),
             meta: loc.meta.clone(),
         })
+    }
+
+    /// Checks that the f32 payloads of episode `i` (`ep`, as read by [`Dataset::episode`])
+    /// are finite; the error names the shard file, the tensor and the step.
+    pub fn check_finite(&self, i: usize, ep: &Episode) -> Result<()> {
+        let loc = self.loc(i)?;
+        let fields = [
+            ("proprio", Some(&ep.proprio)),
+            ("extero", ep.extero.as_ref()),
+            ("action", Some(&ep.action)),
+        ];
+        for (field, t) in fields {
+            let Some(t) = t else { continue };
+            if let Some(k) = t.data().iter().position(|x| !x.is_finite()) {
+                let width = t.shape().get(1).copied().unwrap_or(1).max(1);
+                return Err(shard_mismatch(
+                    self.shards[loc.shard].path(),
+                    format!(
+                        "tensor '{}' holds {} at step {} (dataset {}): datasets must hold finite numbers",
+                        tensor_name(i, field),
+                        t.data()[k],
+                        k / width,
+                        pstr(&self.dir)
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Reads every episode and checks its f32 payloads ([`Dataset::check_finite`]).
+    pub fn check_all_finite(&self) -> Result<()> {
+        for i in 0..self.len() {
+            self.check_finite(i, &self.episode(i)?)?;
+        }
+        Ok(())
     }
 
     /// The `[T, H, W, 3]` bytes of camera `camera` of episode `i`, borrowed from the map.

@@ -95,9 +95,10 @@ pub struct TrainData<'d> {
 impl<'d> TrainData<'d> {
     /// Loads the f32 tensors of every episode of `ds`.
     pub fn load(ds: &'d Dataset) -> Result<TrainData<'d>> {
-        let mut episodes = Vec::with_capacity(ds.len());
+        let mut episodes = Vec::new();
         for i in 0..ds.len() {
             let ep = ds.episode(i)?;
+            ds.check_finite(i, &ep)?;
             episodes.push(EpisodeData {
                 proprio: ep.proprio,
                 extero: ep.extero,

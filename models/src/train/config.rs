@@ -105,6 +105,22 @@ impl TrainConfig {
                 return Err(bad(f, "must be ≥ 1, found 0".into()));
             }
         }
+        use crate::limits::{self, MAX_BATCH, MAX_BATCH_ROWS, MAX_STEPS, MAX_THREADS};
+        let bounded = [
+            ("steps", self.steps, MAX_STEPS),
+            ("batch", self.batch, MAX_BATCH),
+            ("window_len", self.window_len, limits::MAX_WINDOW_LEN),
+            ("threads", self.threads, MAX_THREADS),
+            ("warmup", self.warmup, MAX_STEPS),
+            (
+                "batch × window_len",
+                self.batch.saturating_mul(self.window_len),
+                MAX_BATCH_ROWS,
+            ),
+        ];
+        for (f, v, max) in bounded {
+            limits::check(f, v, max).map_err(|d| bad(f.split(' ').next().unwrap_or(f), d))?;
+        }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return Err(bad(
                 "lr",
@@ -121,7 +137,7 @@ impl TrainConfig {
                 return Err(bad(f, format!("must be a finite number ≥ 0, found {v}")));
             }
         }
-        if !(0.0..=1.0).contains(&self.mask_prob) {
+        if !(self.mask_prob.is_finite() && (0.0..=1.0).contains(&self.mask_prob)) {
             return Err(bad(
                 "mask_prob",
                 format!("must lie in [0, 1], found {}", self.mask_prob),
@@ -166,7 +182,7 @@ impl TrainConfig {
     /// Parses a JSON object of overrides (unknown fields are errors naming `context`).
     pub fn from_json(text: &str, context: &str) -> Result<TrainConfig> {
         let c: TrainConfig =
-            serde_json::from_str(text).map_err(|e| ModelError::InvalidArgument {
+            crate::json_object::parse(text).map_err(|e| ModelError::InvalidArgument {
                 name: context.into(),
                 detail: format!("not a valid train config (JSON): {e}"),
             })?;

@@ -1,5 +1,7 @@
-//! Training output: `metrics.jsonl` (one JSON object per logged step, truncated back to the
-//! checkpoint on resume) and the training progress on stderr (through crosta-ui).
+//! Training output: `metrics.jsonl` (one JSON object per logged step, cut back to the
+//! checkpoint on resume by truncating at a byte offset: the kept records stay byte for byte
+//! as they were written, and a kill at any moment leaves either the old or the cut file)
+//! and the training progress on stderr (through crosta-ui).
 
 use crate::error::{io_err, Result};
 use serde::{Deserialize, Serialize};
@@ -35,32 +37,39 @@ pub struct MetricsLog {
 }
 
 impl MetricsLog {
-    /// Opens `dir/metrics.jsonl` keeping only records with `step ≤ keep_until` (all other
-    /// lines, e.g. logged after the checkpoint a run resumes from, are dropped); returns the
-    /// log and the kept records.
+    /// Opens `dir/metrics.jsonl` keeping the leading complete records with
+    /// `step ≤ keep_until`: the file is truncated (one `set_len`, never rewritten) at the end
+    /// of the last such line, dropping what was logged after the checkpoint a run resumes
+    /// from, a half-written last line, and anything after a line that does not parse.
+    /// Returns the log and the kept records. A missing file is created empty.
     pub fn open(dir: &Path, keep_until: usize) -> Result<(MetricsLog, Vec<MetricsRecord>)> {
         let path = dir.join(METRICS_FILE);
         let mut kept = Vec::new();
+        let mut keep_bytes = 0u64;
         if path.exists() {
-            let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
-            for line in text.lines() {
-                if let Ok(r) = serde_json::from_str::<MetricsRecord>(line) {
-                    if r.step <= keep_until {
-                        kept.push(r);
-                    }
+            let bytes = std::fs::read(&path).map_err(|e| io_err(&path, e))?;
+            let mut pos = 0usize;
+            while let Some(nl) = bytes[pos..].iter().position(|&b| b == b'\n') {
+                let line = &bytes[pos..pos + nl];
+                match serde_json::from_slice::<MetricsRecord>(line) {
+                    Ok(r) if r.step <= keep_until => kept.push(r),
+                    _ => break,
                 }
+                pos += nl + 1;
             }
+            keep_bytes = pos as u64;
         }
-        let mut body = String::new();
-        for r in &kept {
-            body.push_str(&serde_json::to_string(r).expect("record serializes"));
-            body.push('\n');
-        }
-        std::fs::write(&path, body).map_err(|e| io_err(&path, e))?;
         let file = std::fs::OpenOptions::new()
+            .create(true)
             .append(true)
             .open(&path)
             .map_err(|e| io_err(&path, e))?;
+        let len = file.metadata().map_err(|e| io_err(&path, e))?.len();
+        if len > keep_bytes {
+            file.set_len(keep_bytes)
+                .and_then(|_| file.sync_all())
+                .map_err(|e| io_err(&path, e))?;
+        }
         Ok((MetricsLog { path, file }, kept))
     }
 

@@ -123,6 +123,15 @@ pub fn train_step(
         opt.step_with_grad_scale(store, clip_coefficient(grad_norm, max_norm));
     }
     store.zero_grad();
+    // The NaN guard's second half: a finite gradient can still give non-finite parameters
+    // (e.g. from corrupt optimizer state); the run stops before any checkpoint sees them.
+    let params = store.iter().map(|(_, p)| (p.name.as_str(), &*p.value));
+    if let Some(bad) = crate::checkpoint::first_non_finite_in(params) {
+        return Err(ModelError::Training {
+            step,
+            detail: format!("non-finite parameter after the update: {bad}"),
+        });
+    }
     Ok(StepStats {
         loss,
         grad_norm,

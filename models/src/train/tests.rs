@@ -696,3 +696,52 @@ fn resume_of_a_run_from_before_normalization_stays_unnormalized() {
     assert_eq!(losses(&run), losses(&straight));
     assert_eq!(params_of(t.policy()), params_of(&*p_straight));
 }
+
+#[test]
+fn nan_guard_checks_the_updated_parameters() {
+    // Finite loss and gradients, but an update that overflows (an infinite learning rate,
+    // as corrupt optimizer state could give): the step fails naming a parameter.
+    let sp = spec(3);
+    let mut p = build_policy(&tiny(Arch::Sta), &sp, 0).unwrap();
+    let batch = synthetic_batch(&sp, 2, 4, 0);
+    let mut opt = crosta_autograd::AdamW::new(1.0);
+    let e = train_step(&mut *p, &mut opt, &batch, 1, 1.0, f32::INFINITY, 1).unwrap_err();
+    assert!(e.to_string().contains("non-finite parameter"), "{e}");
+}
+
+#[test]
+fn metrics_resume_truncates_bytes_without_reformatting() {
+    let d = tempfile::tempdir().unwrap();
+    let path = d.path().join(METRICS_FILE);
+    // Hand-formatted records (serde would print them differently): kept byte for byte.
+    let kept = "{\"step\":1,\"loss\":1.00000000000000000001,\"lr\":1e-4,\"grad_norm\":0.5,\"elapsed_s\":0.1}\n\
+                {\"step\":2,\"loss\":0.5, \"lr\":1E-4,\"grad_norm\":0.25,\"elapsed_s\":0.2}\n";
+    let after = "{\"step\":3,\"loss\":0.2,\"lr\":1e-4,\"grad_norm\":0.1,\"elapsed_s\":0.3}\n{\"step\":4,\"lo";
+    std::fs::write(&path, format!("{kept}{after}")).unwrap();
+    let (mut log, recs) = super::metrics::MetricsLog::open(d.path(), 2).unwrap();
+    assert_eq!(recs.len(), 2);
+    assert_eq!(std::fs::read_to_string(&path).unwrap(), kept);
+    log.append(&recs[1]).unwrap();
+    assert!(std::fs::read_to_string(&path).unwrap().starts_with(kept));
+    // A half-written last line (a kill mid-append) is dropped even when its step is kept.
+    std::fs::write(&path, format!("{kept}{{\"step\":2,")).unwrap();
+    let (_, recs) = super::metrics::MetricsLog::open(d.path(), 5).unwrap();
+    assert_eq!(recs.len(), 2);
+    assert_eq!(std::fs::read_to_string(&path).unwrap(), kept);
+}
+
+#[test]
+fn new_run_refuses_a_directory_with_foreign_metrics() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = write_ds(&d.path().join("ds"), standard_eps());
+    let out = d.path().join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join(METRICS_FILE), "mine\n").unwrap();
+    let policy = build_policy(&tiny(Arch::Sta), ds.spec(), 1).unwrap();
+    let e = Trainer::new(policy, &ds, cfg(2), &out).err().unwrap();
+    assert!(e.to_string().contains("metrics.jsonl"), "{e}");
+    assert_eq!(
+        std::fs::read_to_string(out.join(METRICS_FILE)).unwrap(),
+        "mine\n"
+    );
+}

@@ -21,7 +21,8 @@ use super::metrics::{MetricsLog, MetricsRecord, Progress};
 use super::plot::write_curves;
 use super::sampler::WindowSampler;
 use super::step::train_step;
-use crate::checkpoint::{normalizer_tensors, policy_from, read_policy_meta, save_policy};
+use crate::checkpoint::{first_non_finite, first_non_finite_in, normalizer_tensors};
+use crate::checkpoint::{policy_from, read_policy_meta, save_policy};
 use crate::checkpoint::{POLICY_FORMAT, POLICY_FORMAT_VERSION};
 use crate::data::Dataset;
 use crate::error::{io_err, pstr, ModelError, Result};
@@ -83,6 +84,79 @@ struct TrainState {
     val_n: usize,
 }
 
+impl TrainState {
+    /// Checks a state read from a checkpoint: counts in range, sums finite, `step` equal to
+    /// the checkpoint's `step` metadata (`step_meta`).
+    fn check(&self, step_meta: &str) -> std::result::Result<(), String> {
+        crate::limits::check("step", self.step, crate::limits::MAX_STEPS)?;
+        if step_meta != self.step.to_string() {
+            return Err(format!(
+                "step {} differs from the checkpoint's 'step' metadata '{step_meta}'",
+                self.step
+            ));
+        }
+        if self.windows == 0 {
+            return Err("windows is 0, expected ≥ 1".into());
+        }
+        let finite = [
+            ("elapsed_s", Some(self.elapsed_s)),
+            ("best_val", self.best_val),
+            ("best_loss", self.best_loss),
+            ("last_loss", self.last_loss.map(f64::from)),
+            ("log_sum", Some(self.log_sum)),
+            ("val_sum", Some(self.val_sum)),
+        ];
+        if let Some((f, v)) = finite
+            .iter()
+            .find(|(_, v)| v.is_some_and(|v| !v.is_finite()))
+        {
+            return Err(format!(
+                "{f} is {}, expected a finite number",
+                v.unwrap_or(0.0)
+            ));
+        }
+        if self.log_n > self.step || self.val_n > self.step {
+            return Err(format!(
+                "log_n {} / val_n {} exceed the step {}",
+                self.log_n, self.val_n, self.step
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// [`crate::limits::check_training_size`] for `cfg`'s batch, as a `batch` argument error.
+fn check_training_size(
+    mcfg: &crate::config::ModelConfig,
+    spec: &crosta_core::EnvSpec,
+    cfg: &TrainConfig,
+) -> Result<()> {
+    crate::limits::check_training_size(mcfg, spec, cfg.batch, cfg.window_len).map_err(|d| {
+        ModelError::InvalidArgument {
+            name: "batch".into(),
+            detail: d,
+        }
+    })
+}
+
+/// Removes `last.safetensors.tmp-*` / `best.safetensors.tmp-*` left by a killed run (the
+/// atomic writers' temporary files; the real files are complete or absent).
+fn remove_stale_temp_files(run_dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(run_dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let name = name.to_string_lossy();
+        let ours = [LAST_CKPT, BEST_CKPT]
+            .iter()
+            .any(|c| name.starts_with(&format!("{c}.tmp-")));
+        if ours && e.path().is_file() {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
 /// A training run over one dataset, writing into one run directory.
 pub struct Trainer<'d> {
     policy: Box<dyn Policy>,
@@ -127,6 +201,7 @@ impl<'d> Trainer<'d> {
         cfg.validate()?;
         cfg.threads = cfg.resolved_threads();
         dataset.check_compatible(policy.spec())?;
+        check_training_size(policy.config(), policy.spec(), &cfg)?;
         if run_dir.join(LAST_CKPT).exists() {
             return Err(ModelError::InvalidArgument {
                 name: "run_dir".into(),
@@ -136,7 +211,18 @@ impl<'d> Trainer<'d> {
                 ),
             });
         }
+        let metrics_path = run_dir.join(super::metrics::METRICS_FILE);
+        if std::fs::metadata(&metrics_path).is_ok_and(|m| m.len() > 0) {
+            return Err(ModelError::InvalidArgument {
+                name: "run_dir".into(),
+                detail: format!(
+                    "{} holds a metrics.jsonl but no {LAST_CKPT} (not a resumable run); choose another directory or remove it",
+                    pstr(&run_dir)
+                ),
+            });
+        }
         std::fs::create_dir_all(&run_dir).map_err(|e| io_err(&run_dir, e))?;
+        remove_stale_temp_files(&run_dir);
         let data = TrainData::load(dataset)?;
         let policy: Box<dyn Policy> = if cfg.normalize && policy.normalizer().is_none() {
             Box::new(NormalizedPolicy::new(policy, data.normalizer()?)?)
@@ -199,17 +285,33 @@ impl<'d> Trainer<'d> {
                 )
             })
         };
-        let mut cfg: TrainConfig = serde_json::from_str(get(CONFIG_KEY)?)
+        let mut cfg: TrainConfig = crate::json_object::parse(get(CONFIG_KEY)?)
             .map_err(|e| ckpt_err(&path, format!("metadata '{CONFIG_KEY}' is invalid: {e}")))?;
-        cfg.validate()?;
-        let state: TrainState = serde_json::from_str(get(STATE_KEY)?)
+        cfg.validate()
+            .map_err(|e| ckpt_err(&path, format!("metadata '{CONFIG_KEY}': {e}")))?;
+        let state: TrainState = crate::json_object::parse(get(STATE_KEY)?)
             .map_err(|e| ckpt_err(&path, format!("metadata '{STATE_KEY}' is invalid: {e}")))?;
+        state
+            .check(get("step")?)
+            .map_err(|e| ckpt_err(&path, format!("metadata '{STATE_KEY}': {e}")))?;
         // The stored statistics, never recomputed ones: the run continues exactly. A run from
         // before normalization existed has none (its config lacks the field: default on).
+        check_training_size(&mcfg, &spec, &cfg)
+            .map_err(|e| ckpt_err(&path, format!("metadata '{CONFIG_KEY}': {e}")))?;
         let policy = policy_from(&file, &mcfg, &spec)?;
         cfg.normalize = policy.normalizer().is_some();
         let mut opt = AdamW::new(cfg.lr).with_weight_decay(cfg.weight_decay);
         opt.load_state(policy.params(), &file)?;
+        if opt.steps() > state.step as u64 {
+            return Err(ckpt_err(
+                &path,
+                format!(
+                    "metadata 'optim.step' = {} exceeds the trainer's step {} (one update per step at most)",
+                    opt.steps(),
+                    state.step
+                ),
+            ));
+        }
         dataset.check_compatible(policy.spec())?;
         let data = TrainData::load(dataset)?;
         let sampler = WindowSampler::new(&data.lens(), cfg.window_len, cfg.seed)?;
@@ -225,6 +327,7 @@ impl<'d> Trainer<'d> {
                 ),
             });
         }
+        remove_stale_temp_files(&run_dir);
         let (metrics, kept) = MetricsLog::open(&run_dir, state.step)?;
         let loss_curve = kept.iter().map(|r| (r.step as f64, r.loss)).collect();
         let val_curve = kept
@@ -463,9 +566,17 @@ impl<'d> Trainer<'d> {
     fn save_last(&self) -> Result<()> {
         let policy = &*self.policy;
         let store = policy.params();
+
         let spec = serde_json::to_string(policy.spec()).expect("EnvSpec serializes");
         let state = serde_json::to_string(&self.state).expect("TrainState serializes");
         let optim_tensors = self.opt.state_tensors(store);
+        let optim_named = optim_tensors.iter().map(|(n, t)| (n.as_str(), t));
+        if let Some(bad) = first_non_finite(policy).or_else(|| first_non_finite_in(optim_named)) {
+            return Err(ModelError::Training {
+                step: self.state.step,
+                detail: format!("{LAST_CKPT} not written: {bad}"),
+            });
+        }
         let mut w = SafeWriter::new()
             .metadata(&self.opt.state_metadata(store))
             .meta("format", POLICY_FORMAT)
