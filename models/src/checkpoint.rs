@@ -136,10 +136,17 @@ pub fn read_policy_meta(
     Ok((cfg, spec, meta))
 }
 
-/// Checks, before any model is built, that the parameter tensors of `file` (all but the
-/// optimizer's and the normalizer's) hold exactly the values `cfg` and `spec` imply
-/// ([`param_count`]), and that this count is within [`crate::limits::MAX_PARAMS`].
-fn check_param_values(file: &SafeFile, cfg: &ModelConfig, spec: &EnvSpec) -> Result<()> {
+/// Compares, before any model is built, the parameter values `cfg` and `spec` imply
+/// ([`param_count`](crate::limits::param_count), within [`crate::limits::MAX_PARAMS`]) with
+/// the values the file's parameter tensors hold (all but the optimizer's and normalizer's).
+/// Equal: `Ok(None)`. Different and the model would be more than twice the file (plus
+/// 1M values): an error, nothing is built. Otherwise `Ok(Some(note))`: the model is small
+/// enough to build, and the loader then names the missing, extra or misshaped tensor.
+fn check_param_values(
+    file: &SafeFile,
+    cfg: &ModelConfig,
+    spec: &EnvSpec,
+) -> Result<Option<String>> {
     let path = pstr(file.path());
     let expected = check_param_count(cfg, spec).map_err(|detail| ModelError::Checkpoint {
         path: path.clone(),
@@ -156,18 +163,25 @@ fn check_param_values(file: &SafeFile, cfg: &ModelConfig, spec: &EnvSpec) -> Res
             .map(|&s| s as u128)
             .product::<u128>();
     }
-    if found != expected {
-        return Err(ModelError::Checkpoint {
-            path,
-            detail: format!(
-                "metadata 'config' ({} d_model {}, n_layers {}) and 'env_spec' imply {expected} parameter values, but the file's tensors hold {found}",
-                cfg.arch.name(),
-                cfg.d_model,
-                cfg.n_layers
-            ),
-        });
+    if found == expected {
+        return Ok(None);
     }
-    Ok(())
+    let note = format!(
+        "metadata 'config' ({} d_model {}, n_layers {}) and 'env_spec' imply {expected} parameter values, but the file's tensors hold {found}",
+        cfg.arch.name(),
+        cfg.d_model,
+        cfg.n_layers
+    );
+    if expected > 2 * found + (1 << 20) {
+        return Err(ModelError::Checkpoint { path, detail: note });
+    }
+    Ok(Some(note))
+}
+
+/// `msg` without a leading `"<path>: "`.
+fn strip_path(msg: &str, path: &Path) -> String {
+    let prefix = format!("{}: ", pstr(path));
+    msg.strip_prefix(&prefix).unwrap_or(msg).to_string()
 }
 
 /// Loads a policy saved by [`save_policy`] (wrapped in its normalizer when it has one).
@@ -184,14 +198,31 @@ pub(crate) fn policy_from(
     cfg: &ModelConfig,
     spec: &EnvSpec,
 ) -> Result<Box<dyn Policy>> {
-    check_param_values(file, cfg, spec)?;
+    let mismatch = check_param_values(file, cfg, spec)?;
     let mut policy = build_policy(cfg, spec, 0).map_err(|e| ModelError::Checkpoint {
         path: pstr(file.path()),
         detail: format!("cannot build the model it describes: {e}"),
     })?;
-    policy
+    let loaded = policy
         .params_mut()
-        .load_from_allowing(file, &[NORMALIZER_PREFIX])?;
+        .load_from_allowing(file, &[NORMALIZER_PREFIX]);
+    match (loaded, mismatch) {
+        (Ok(()), None) => {}
+        (Err(e), None) => return Err(e.into()),
+        // The loader's message names the tensor; the note says what the config implies.
+        (Err(e), Some(note)) => {
+            return Err(ModelError::Checkpoint {
+                path: pstr(file.path()),
+                detail: format!("{} ({note})", strip_path(&e.to_string(), file.path())),
+            })
+        }
+        (Ok(()), Some(note)) => {
+            return Err(ModelError::Checkpoint {
+                path: pstr(file.path()),
+                detail: note,
+            })
+        }
+    }
     Ok(match Normalizer::read(file, spec)? {
         Some(n) => Box::new(NormalizedPolicy::new(policy, n)?),
         None => policy,

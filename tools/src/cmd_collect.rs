@@ -147,21 +147,22 @@ pub fn run(a: Args) -> Result<()> {
     ] {
         check(flag, v, max).map_err(anyhow::Error::msg)?;
     }
-    let episodes_per_shard = match (a.resume, a.episodes_per_shard) {
-        (true, given) => {
-            let m = crosta_models::data::Manifest::load(&a.out).with_context(|| {
-                format!("--resume: {} is not a dataset to continue", a.out.display())
-            })?;
-            if let Some(n) = given.filter(|&n| n != m.episodes_per_shard) {
-                bail!(
-                    "--episodes-per-shard {n}: the dataset in {} was collected with {}; a resumed collection keeps it (leave the flag out)",
-                    a.out.display(),
-                    m.episodes_per_shard
-                );
-            }
-            m.episodes_per_shard
+    // A resumed collection continues with the dataset's shard size: a different one given
+    // explicitly is an error, not silently ignored. (--resume into an empty directory starts.)
+    let has_manifest = crosta_models::data::Manifest::path_in(&a.out).exists();
+    let episodes_per_shard = if a.resume && has_manifest {
+        let m = crosta_models::data::Manifest::load(&a.out)
+            .with_context(|| format!("--resume: cannot continue {}", a.out.display()))?;
+        if let Some(n) = a.episodes_per_shard.filter(|&n| n != m.episodes_per_shard) {
+            bail!(
+                "--episodes-per-shard {n}: the dataset in {} was collected with {}; a resumed collection keeps it (leave the flag out)",
+                a.out.display(),
+                m.episodes_per_shard
+            );
         }
-        (false, given) => given.unwrap_or(50),
+        m.episodes_per_shard
+    } else {
+        a.episodes_per_shard.unwrap_or(50)
     };
     let opts = CollectOptions {
         episodes: a.episodes,

@@ -294,10 +294,10 @@ impl<'d> Trainer<'d> {
         state
             .check(get("step")?)
             .map_err(|e| ckpt_err(&path, format!("metadata '{STATE_KEY}': {e}")))?;
-        // The stored statistics, never recomputed ones: the run continues exactly. A run from
-        // before normalization existed has none (its config lacks the field: default on).
         check_training_size(&mcfg, &spec, &cfg)
             .map_err(|e| ckpt_err(&path, format!("metadata '{CONFIG_KEY}': {e}")))?;
+        // The stored statistics, never recomputed ones: the run continues exactly. A run from
+        // before normalization existed has none (its config lacks the field: default on).
         let policy = policy_from(&file, &mcfg, &spec)?;
         cfg.normalize = policy.normalizer().is_some();
         let mut opt = AdamW::new(cfg.lr).with_weight_decay(cfg.weight_decay);
