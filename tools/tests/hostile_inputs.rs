@@ -1199,6 +1199,9 @@ fn hostile_checkpoint(dir: &Path, name: &str, key: &str, field: &str, v: Value) 
     p
 }
 
+/// One edit of a checkpoint's contents.
+type Mutation = Box<dyn FnOnce(&mut St)>;
+
 /// A run directory whose last.safetensors has one optimizer / trainer mutation applied.
 fn hostile_run(name: &str, mutate: impl FnOnce(&mut St)) -> PathBuf {
     let run = fresh_dir(name);
@@ -1454,7 +1457,7 @@ fn hostile_inputs_cli() {
 
     // 2. Corrupt optimizer state: train --resume fails, last.safetensors stays as it was.
     let psq = read_st(&f.run.join("last.safetensors")).names_with("optim.exp_avg_sq.")[0].clone();
-    let mutations: Vec<(&str, Box<dyn FnOnce(&mut St)>)> = vec![
+    let mutations: Vec<(&str, Mutation)> = vec![
         (
             "exp_avg_sq",
             Box::new(move |st: &mut St| {
