@@ -137,7 +137,7 @@ pub fn check_param_count(cfg: &ModelConfig, spec: &EnvSpec) -> Result<u128, Stri
     let n = param_count(cfg, spec);
     if n > MAX_PARAMS {
         return Err(exceeds(
-            &format!("parameter count of this {} config", cfg.arch.name()),
+            &format!("parameter count of config {}", cfg.to_json()),
             n,
             MAX_PARAMS,
         ));
