@@ -12,9 +12,8 @@ use safetensors::tensor::Metadata;
 use safetensors::{Dtype, SafeTensors};
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Read, Write};
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
 /// Tensor names with this prefix hold optimizer state; `ParamStore::load` ignores them.
@@ -213,50 +212,19 @@ impl<'a> SafeWriter<'a> {
         Ok((bytes, order))
     }
 
-    /// Writes the file atomically: `<path>.tmp-<pid>-<n>` in the same directory, fsync,
-    /// rename over `path`, fsync the directory. On error the temporary file is removed.
+    /// Writes the file atomically ([`crate::atomic_file`]).
     pub fn write_atomic(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
         let (header, order) = self.header(path)?;
-        static COUNTER: AtomicUsize = AtomicUsize::new(0);
-        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-        let mut tmp_name = path
-            .file_name()
-            .ok_or_else(|| {
-                io_err(
-                    path,
-                    std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file path"),
-                )
-            })?
-            .to_os_string();
-        tmp_name.push(format!(".tmp-{}-{n}", std::process::id()));
-        let tmp = path.with_file_name(tmp_name);
-        let res = (|| -> std::io::Result<()> {
-            let file = File::create(&tmp)?;
-            let mut w = BufWriter::with_capacity(1 << 20, file);
+        crate::atomic_file::write_atomic_with(path, |w| {
             w.write_all(&(header.len() as u64).to_le_bytes())?;
             w.write_all(&header)?;
             for &i in &order {
-                self.entries[i].1.write_to(&mut w)?;
+                self.entries[i].1.write_to(w)?;
             }
-            let file = w.into_inner().map_err(|e| e.into_error())?;
-            file.sync_all()?;
-            drop(file);
-            std::fs::rename(&tmp, path)
-        })();
-        if let Err(e) = res {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(io_err(path, e));
-        }
-        // Make the rename durable; some filesystems refuse to fsync a directory, ignore that.
-        let dir = match path.parent() {
-            Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
-        if let Ok(d) = File::open(&dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
+            Ok(())
+        })
+        .map_err(|e| io_err(path, e))
     }
 }
 

@@ -1,6 +1,7 @@
 //! `crosta-autograd`: reverse-mode automatic differentiation over `crosta-core` tensors,
 //! plus the parameter store, safetensors I/O, optimizers and the gradient checker.
 
+pub mod atomic_file;
 pub mod error;
 pub mod gradcheck;
 pub mod graph;

@@ -134,7 +134,7 @@ pub fn run(a: Args) -> Result<()> {
     println!("figure written to {}", a.out.display());
     if let Some(path) = &a.json {
         let text = serde_json::to_string_pretty(&report)?;
-        write_atomic(path, text.as_bytes())
+        crosta_models::atomic_file::write_atomic(path, text.as_bytes())
             .with_context(|| format!("--json {}", path.display()))?;
         println!("numbers written to {}", path.display());
     }
@@ -346,17 +346,4 @@ fn draw(path: &Path, title: &str, r: &Report) -> Result<()> {
     let size = (1600, 70 + 430 * r.steps.len() as u32);
     figure(path, title, size, &[3.0, 2.0], &panels)?;
     Ok(())
-}
-
-/// Writes `bytes` to `path` through a temporary file and a rename.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let name = path.file_name().context("the path names no file")?;
-    let tmp = path.with_file_name(format!(
-        ".{}.tmp{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display()))
 }

@@ -90,13 +90,10 @@ pub fn default_out(spec: &Spec) -> PathBuf {
     Path::new("runs").join("experiments").join(&spec.name)
 }
 
-/// Writes `bytes` to `path` through a temp file and a rename.
+/// Writes `bytes` to `path` atomically (`crosta_models::atomic_file`), naming the file on error.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
+    crosta_models::atomic_file::write_atomic(path, bytes)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Rewrites `results.json`, the figures and `report.md` in `out` from the cells on disk.
