@@ -6,10 +6,10 @@
 
 pub mod attention;
 pub mod block_cache;
+pub mod cpu;
 pub mod error;
 pub mod ops;
 pub mod rng;
-pub(crate) mod simd;
 pub mod spec;
 pub mod team;
 pub mod tensor;

@@ -210,29 +210,7 @@ pub(crate) fn softmax_rows_backward(p: &[f32], g: &mut [f32], cols: usize) {
     }
 }
 
-pub(crate) use crate::simd::{has_avx512, simd};
-
-/// Defines `fn name(args)` twice: a copy compiled with AVX-512F (taken when the CPU has it)
-/// and the baseline copy; the `#[inline(always)]` loops above are inlined into both.
-macro_rules! multiversion {
-    ($(#[$m:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
-        $(#[$m])*
-        fn $name($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f,avx2,fma")]
-                $(#[$m])*
-                unsafe fn fast($($arg: $ty),*) $body
-                if $crate::attention::kernels::has_avx512() {
-                    // SAFETY: AVX-512F was detected on this CPU.
-                    return unsafe { fast($($arg),*) };
-                }
-            }
-            $body
-        }
-    };
-}
-pub(crate) use multiversion;
+pub(crate) use crate::cpu::simd::{has_avx512, multiversion, simd};
 
 /// True when a kernel with `items` independent parts and `work` total flops should use rayon.
 #[inline(always)]

@@ -20,16 +20,18 @@ const TK: usize = 32;
 /// Rows and columns of one f32 result tile.
 const T: usize = 16;
 
-/// Whether AMX-BF16 can run here: the CPU has it and the OS granted this process the tile
-/// state (requested on the first call). `CROSTA_NO_AMX=1` turns it off.
+/// Whether the AMX-BF16 path is in use: the CPU has it, the OS granted this process the tile
+/// state, and the level is not capped below `amx` (`crate::cpu`: `CROSTA_ISA`, or
+/// `CROSTA_NO_AMX=1`).
 pub fn available() -> bool {
+    crate::cpu::active() == crate::cpu::Isa::Amx
+}
+
+/// CPUID reports AMX-BF16 + AMX-TILE and the OS grants the tile state (requested once;
+/// `crate::cpu::isa::detected` asks).
+pub(crate) fn request_tiles() -> bool {
     static OK: OnceLock<bool> = OnceLock::new();
-    *OK.get_or_init(|| {
-        if std::env::var_os("CROSTA_NO_AMX").is_some_and(|v| v != "0") {
-            return false;
-        }
-        imp::request()
-    })
+    *OK.get_or_init(imp::request)
 }
 
 /// The bf16 bits nearest to `v` (round to nearest even).

@@ -1,7 +1,6 @@
 //! Elementwise kernels: NumPy-style broadcasting binary ops (add, sub, mul, div), scalar ops,
 //! unary maps, and `reduce_to_shape` (summing a broadcast gradient back to an input's shape).
 
-use crate::simd::has_avx512;
 use crate::tensor::MAX_RANK;
 use crate::threads;
 use crate::Tensor;
@@ -254,55 +253,28 @@ pub fn map_par(t: &Tensor, f: impl Fn(f32) -> f32 + Sync + Send) -> Tensor {
     Tensor::from_vec(out, t.shape())
 }
 
-/// `o[i] = f(x[i])`, compiled with AVX-512 when the CPU has it: maps built on `fastmath`
-/// (exp, erf: GELU and its gradient) then vectorize 16 wide with native rounding instead of
-/// calling libm's `floorf` per element.
+/// `o[i] = f(x[i])`, compiled at the active SIMD width (`crate::cpu::simd`): maps built on
+/// `fastmath` (exp, erf: GELU and its gradient) then vectorize 8 or 16 wide with native
+/// rounding instead of calling libm's `floorf` per element.
 #[inline(always)]
 fn map_loop<F: Fn(f32) -> f32>(o: &mut [MaybeUninit<f32>], x: &[f32], f: &F) {
     assert_eq!(o.len(), x.len());
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx512f,avx2,fma")]
-        unsafe fn fast<F: Fn(f32) -> f32>(o: &mut [MaybeUninit<f32>], x: &[f32], f: &F) {
-            o.iter_mut().zip(x).for_each(|(o, &x)| {
-                o.write(f(x));
-            });
-        }
-        if has_avx512() {
-            // SAFETY: AVX-512F was detected on this CPU.
-            return unsafe { fast(o, x, f) };
-        }
-    }
-    o.iter_mut().zip(x).for_each(|(o, &x)| {
-        o.write(f(x));
-    });
+    crate::cpu::simd::simd(|| {
+        o.iter_mut().zip(x).for_each(|(o, &x)| {
+            o.write(f(x));
+        })
+    })
 }
 
 /// `o[i] = f(x[i], y[i])`, compiled as [`map_loop`].
 #[inline(always)]
 fn zip_loop<F: Fn(f32, f32) -> f32>(o: &mut [MaybeUninit<f32>], x: &[f32], y: &[f32], f: &F) {
     assert!(o.len() == x.len() && o.len() == y.len());
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx512f,avx2,fma")]
-        unsafe fn fast<F: Fn(f32, f32) -> f32>(
-            o: &mut [MaybeUninit<f32>],
-            x: &[f32],
-            y: &[f32],
-            f: &F,
-        ) {
-            for ((o, &x), &y) in o.iter_mut().zip(x).zip(y) {
-                o.write(f(x, y));
-            }
+    crate::cpu::simd::simd(|| {
+        for ((o, &x), &y) in o.iter_mut().zip(x).zip(y) {
+            o.write(f(x, y));
         }
-        if has_avx512() {
-            // SAFETY: AVX-512F was detected on this CPU.
-            return unsafe { fast(o, x, y, f) };
-        }
-    }
-    for ((o, &x), &y) in o.iter_mut().zip(x).zip(y) {
-        o.write(f(x, y));
-    }
+    })
 }
 
 /// `f(a, b)` over two equal-shaped tensors (no broadcasting), parallel as [`map_par`].

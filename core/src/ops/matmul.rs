@@ -1,7 +1,8 @@
 //! Matrix products: `matmul` (optionally transposed operands, batched, broadcast of a 2-D right
 //! operand) and `linear` (x · Wᵀ + b with PyTorch's `[out, in]` weight layout).
 
-use crate::ops::packed::{detected_isa, pack_and_gemm, skinny_gemm, Isa, PAR_MIN_FLOPS};
+use crate::cpu::vector_isa;
+use crate::ops::packed::{pack_and_gemm, skinny_gemm, Isa, PAR_MIN_FLOPS};
 use crate::threads::{in_worker, num_threads, par_for};
 use crate::Tensor;
 use faer::linalg::matmul::matmul as faer_matmul;
@@ -37,7 +38,7 @@ impl Backend {
     /// The concrete backend `Auto` resolves to for this problem.
     pub fn resolve(self, m: usize, k: usize, n: usize, ta: bool, _tb: bool) -> Backend {
         match self {
-            Backend::Auto if !ta && m <= SKINNY_ROWS && detected_isa() != Isa::Scalar => {
+            Backend::Auto if !ta && m <= SKINNY_ROWS && vector_isa() != Isa::Scalar => {
                 Backend::Kernel
             }
             // Split over threads, per-thread packing of B scales better than faer's split
@@ -47,7 +48,7 @@ impl Backend {
                     && 2 * m * k * n >= PAR_MIN_FLOPS
                     && !in_worker()
                     && num_threads() > 1
-                    && detected_isa() != Isa::Scalar =>
+                    && vector_isa() != Isa::Scalar =>
             {
                 Backend::Packed
             }
@@ -58,13 +59,13 @@ impl Backend {
                 if ta
                     && m * n >= TRANSPOSED_PACK_MIN_OUTPUT
                     && k >= 64
-                    && detected_isa() == Isa::Avx512 =>
+                    && vector_isa() == Isa::Avx512 =>
             {
                 Backend::Packed
             }
             Backend::Auto => Backend::Faer,
             Backend::Kernel if ta => Backend::Faer,
-            Backend::Packed if ta && detected_isa() != Isa::Avx512 => Backend::Faer,
+            Backend::Packed if ta && vector_isa() != Isa::Avx512 => Backend::Faer,
             b => b,
         }
     }
@@ -199,7 +200,7 @@ unsafe fn gemm_raw(
     let flops = 2 * m * k * n;
     match resolved {
         Backend::Kernel => {
-            let isa = detected_isa();
+            let isa = vector_isa();
             let parallel = !in_worker() && num_threads() > 1;
             let dst = std::slice::from_raw_parts_mut(dst, m * n);
             skinny_gemm(isa, dst, a, b, m, k, n, tb, accumulate, parallel);

@@ -3,7 +3,6 @@
 
 use crate::threads::in_worker;
 use crate::Tensor;
-use std::sync::OnceLock;
 
 /// Width (output columns) of one packed panel; two AVX-512 vectors.
 pub const NR: usize = 32;
@@ -19,45 +18,9 @@ const MC: usize = 144;
 /// best-of-40 (`backend_timings` in `ops::matmul`).
 pub const PAR_MIN_FLOPS: usize = 4 << 20;
 
-/// Instruction-set path of the microkernels.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Isa {
-    /// AVX-512F FMA kernels (32 zmm registers).
-    Avx512,
-    /// AVX2 + FMA kernels (16 ymm registers).
-    Avx2,
-    /// Portable scalar loops.
-    Scalar,
-}
-
-impl Isa {
-    /// Whether this CPU can run the path.
-    pub fn available(self) -> bool {
-        match self {
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => {
-                std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-            }
-            Isa::Scalar => true,
-            #[allow(unreachable_patterns)]
-            _ => false,
-        }
-    }
-}
-
-/// The best path this CPU supports (detected once, then cached).
-pub fn detected_isa() -> Isa {
-    static ISA: OnceLock<Isa> = OnceLock::new();
-    *ISA.get_or_init(|| {
-        [Isa::Avx512, Isa::Avx2]
-            .into_iter()
-            .find(|i| i.available())
-            .unwrap_or(Isa::Scalar)
-    })
-}
+/// Instruction-set path of the microkernels (`crate::cpu::Isa`; `Amx` runs the vector
+/// kernels on AVX-512).
+pub use crate::cpu::Isa;
 
 /// Raw pointer that may cross threads (each thread writes a disjoint column range).
 #[derive(Clone, Copy)]
@@ -126,7 +89,7 @@ pub(crate) unsafe fn panel_gemm(
     ldc: usize,
     accumulate: bool,
 ) {
-    match isa {
+    match isa.vector() {
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 => {
             let rb = row_block(m, 12);
@@ -150,33 +113,20 @@ pub(crate) unsafe fn panel_gemm(
             }
         }
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => {
-            let rb = row_block(m, 6);
-            // Two 16-column halves per panel.
-            let mut j = 0;
-            while j < ncols {
-                let w = (ncols - j).min(16);
-                let mut i = 0;
-                while i < m {
-                    let r = rb.min(m - i);
-                    x86::panel256(
-                        r,
-                        a.add(i * lda),
-                        lda,
-                        k,
-                        b.add(j),
-                        ldb,
-                        if padded { 16 } else { w },
-                        w,
-                        c.add(i * ldc + j),
-                        ldc,
-                        accumulate,
-                    );
-                    i += r;
-                }
-                j += 16;
-            }
-        }
+        Isa::Avx2 => crate::cpu::avx2::panel(
+            crate::cpu::avx2::F32,
+            a,
+            lda,
+            m,
+            k,
+            b,
+            ldb,
+            if padded { NR } else { ncols },
+            ncols,
+            c,
+            ldc,
+            accumulate,
+        ),
         _ => {
             for i in 0..m {
                 for j in 0..ncols {
@@ -280,6 +230,7 @@ pub(crate) unsafe fn dot_gemm(
     ldc: usize,
     accumulate: bool,
 ) {
+    let isa = isa.vector();
     match isa {
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 | Isa::Avx2 => {
@@ -470,7 +421,7 @@ impl PackedMatrix {
 
     /// `out[rows×out] (+)= x[rows×in] · Wᵀ` on row-major slices, best available kernel.
     pub fn matmul_into(&self, x: &[f32], rows: usize, out: &mut [f32], accumulate: bool) {
-        self.matmul_into_isa(detected_isa(), x, rows, out, accumulate, true);
+        self.matmul_into_isa(crate::cpu::vector_isa(), x, rows, out, accumulate, true);
     }
 
     /// As [`Self::matmul_into`] with a forced kernel path and optional column threading.
@@ -592,7 +543,7 @@ pub(crate) unsafe fn pack_and_gemm(
     assert!(a.len() >= m * k && b.len() >= k * n);
     // Its one caller (`gemm_raw`) has already handled empty products.
     debug_assert!(m > 0 && n > 0 && k > 0);
-    let isa = detected_isa();
+    let isa = crate::cpu::vector_isa();
     assert!(
         !ta || isa == Isa::Avx512,
         "packed product with transposed lhs needs AVX-512"
@@ -860,84 +811,11 @@ mod x86 {
         }
     }
 
-    /// Dispatches `r` (1..=6) rows to the AVX2 `R×16` kernel.
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn panel256(
-        r: usize,
-        a: *const f32,
-        lda: usize,
-        k: usize,
-        b: *const f32,
-        ldb: usize,
-        readable: usize,
-        ncols: usize,
-        c: *mut f32,
-        ldc: usize,
-        acc: bool,
-    ) {
-        macro_rules! go {
-            ($($n:literal)*) => {
-                match r {
-                    $($n => mk256::<$n>(a, lda, k, b, ldb, readable, ncols, c, ldc, acc),)*
-                    _ => unreachable!(),
-                }
-            };
-        }
-        go!(1 2 3 4 5 6)
-    }
-
     /// Lane mask (all-ones lanes first) selecting the low `n` of 8 lanes.
     #[inline(always)]
     unsafe fn mask8(n: usize) -> __m256i {
         const M: [i32; 16] = [-1, -1, -1, -1, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0];
         _mm256_loadu_si256(M.as_ptr().add(8 - n.min(8)) as *const __m256i)
-    }
-
-    /// `R × 16` panel with AVX2 FMA.
-    #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn mk256<const R: usize>(
-        a: *const f32,
-        lda: usize,
-        k: usize,
-        b: *const f32,
-        ldb: usize,
-        readable: usize,
-        ncols: usize,
-        c: *mut f32,
-        ldc: usize,
-        acc: bool,
-    ) {
-        let mut c0 = [_mm256_setzero_ps(); R];
-        let mut c1 = [_mm256_setzero_ps(); R];
-        let (l0, l1) = (mask8(readable), mask8(readable.saturating_sub(8)));
-        for p in 0..k {
-            let bp = b.add(p * ldb);
-            let (b0, b1) = if readable >= 16 {
-                (_mm256_loadu_ps(bp), _mm256_loadu_ps(bp.add(8)))
-            } else {
-                (
-                    _mm256_maskload_ps(bp, l0),
-                    _mm256_maskload_ps(bp.add(8), l1),
-                )
-            };
-            for i in 0..R {
-                let av = _mm256_set1_ps(*a.add(i * lda + p));
-                c0[i] = _mm256_fmadd_ps(av, b0, c0[i]);
-                c1[i] = _mm256_fmadd_ps(av, b1, c1[i]);
-            }
-        }
-        let (s0, s1) = (mask8(ncols), mask8(ncols.saturating_sub(8)));
-        for i in 0..R {
-            let cp = c.add(i * ldc);
-            let (mut v0, mut v1) = (c0[i], c1[i]);
-            if acc {
-                v0 = _mm256_add_ps(v0, _mm256_maskload_ps(cp, s0));
-                v1 = _mm256_add_ps(v1, _mm256_maskload_ps(cp.add(8), s1));
-            }
-            _mm256_maskstore_ps(cp, s0, v0);
-            _mm256_maskstore_ps(cp.add(8), s1, v1);
-        }
     }
 
     /// Dispatches an `r × cols` (r ≤ 8, cols ≤ 3) block to the AVX-512 dot kernel.
@@ -1124,9 +1002,9 @@ mod tests {
     }
 
     fn isas() -> Vec<Isa> {
-        [Isa::Avx512, Isa::Avx2, Isa::Scalar]
+        crate::cpu::available_levels()
             .into_iter()
-            .filter(|i| i.available())
+            .filter(|&i| i != Isa::Amx)
             .collect()
     }
 

@@ -10,9 +10,10 @@
 //! same-input projections can be concatenated into one (fewer passes over the input and one
 //! dispatch), and both threads stream disjoint panel ranges.
 
+use crate::cpu::{vector_isa, Isa};
 use crate::ops::activation::gelu_scalar;
 use crate::ops::amx::{self, bf16_round, AmxWeights};
-use crate::ops::packed::{detected_isa, panel_gemm, PackedMatrix, NR};
+use crate::ops::packed::{panel_gemm, PackedMatrix, NR};
 use crate::threads::{in_worker, num_threads};
 use crate::Tensor;
 
@@ -140,7 +141,7 @@ impl PackedLinear {
     }
 
     /// The weight as f32 `[out, in]` rows (bf16 values widened).
-    fn weight_rows(&self) -> Vec<f32> {
+    pub fn weight_rows(&self) -> Vec<f32> {
         let (n, k) = (self.out_f, self.in_f);
         // Element (j, q) of a panel layout: panel j/NR, row q, column j%NR.
         let unpanel = |at: &dyn Fn(usize) -> f32| {
@@ -317,7 +318,7 @@ impl PackedLinear {
         act: Epilogue,
         accumulate: bool,
     ) {
-        let isa = detected_isa();
+        let isa = vector_isa();
         // Panel groups outermost: a group's weights (≤ 256 KiB) are read from memory once and
         // stay in L2 while every row block passes over them (the weights of a policy step do
         // not fit in cache, the activations do).
@@ -346,7 +347,7 @@ impl PackedLinear {
         g1: usize,
         act: Epilogue,
         accumulate: bool,
-        isa: crate::ops::packed::Isa,
+        isa: Isa,
     ) {
         let (n, k) = (self.out_features(), self.in_features());
         let (j0, j1) = (g0 * NR, (g1 * NR).min(n));
@@ -479,7 +480,7 @@ fn bf16_value(b: u16) -> f32 {
 /// Pointers cover the described ranges.
 #[allow(clippy::too_many_arguments)]
 unsafe fn bf16_panel_gemm(
-    isa: crate::ops::packed::Isa,
+    isa: Isa,
     a: *const f32,
     lda: usize,
     m: usize,
@@ -491,7 +492,25 @@ unsafe fn bf16_panel_gemm(
     acc: bool,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if isa == crate::ops::packed::Isa::Avx512 {
+    if isa.vector() == Isa::Avx2 {
+        crate::cpu::avx2::panel(
+            crate::cpu::avx2::Bf16,
+            a,
+            lda,
+            m,
+            k,
+            b,
+            NR,
+            NR,
+            ncols,
+            c,
+            ldc,
+            acc,
+        );
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if isa.vector() == Isa::Avx512 {
         let blocks = m.div_ceil(12);
         let rb = m.div_ceil(blocks.max(1));
         let mut i = 0;
@@ -713,7 +732,7 @@ mod tests {
                 for pnl in 0..n.div_ceil(NR) {
                     unsafe {
                         bf16_panel_gemm(
-                            crate::ops::packed::Isa::Scalar,
+                            Isa::Scalar,
                             x.data().as_ptr(),
                             k,
                             rows,
@@ -839,6 +858,7 @@ mod timing {
                 .map(|_| normal_tensor(&mut rng, &[n, k], 0.0, 0.1))
                 .collect();
             let lins: Vec<PackedLinear> = ws.iter().map(|w| PackedLinear::new(w, None)).collect();
+            let bf16s: Vec<PackedLinear> = lins.iter().map(|l| l.to_bf16_panels()).collect();
             let mut y = vec![0.0f32; rows * n];
             let time = |f: &mut dyn FnMut()| {
                 let mut best = f64::MAX;
@@ -854,6 +874,11 @@ mod timing {
                     l.forward_into(x.data(), rows, &mut y, n, Epilogue::None, false);
                 }
             });
+            let tb = time(&mut || {
+                for l in &bf16s {
+                    l.forward_into(x.data(), rows, &mut y, n, Epilogue::None, false);
+                }
+            });
             let tg = time(&mut || {
                 for w in &ws {
                     gemm_slices(&mut y, x.data(), w.data(), rows, k, n, false, true, false);
@@ -861,9 +886,12 @@ mod timing {
             });
             let gf = |us: f64| 2.0 * (rows * k * n) as f64 / us / 1e3;
             eprintln!(
-                "{rows}x{k}x{n}: packed {tp:.1} us ({:.1} GF/s, {:.1} GB/s)  generic {tg:.1} us ({:.1} GF/s)",
+                "{rows}x{k}x{n} [{}]: packed {tp:.1} us ({:.1} GF/s, {:.1} GB/s)  bf16 {tb:.1} us ({:.1} GF/s, {:.1} GB/s)  generic {tg:.1} us ({:.1} GF/s)",
+                crate::cpu::isa_name(),
                 gf(tp),
                 (k * n * 4) as f64 / tp / 1e3,
+                gf(tb),
+                (k * n * 2) as f64 / tb / 1e3,
                 gf(tg)
             );
         }

@@ -1,0 +1,216 @@
+//! Every dispatch level this CPU supports (`crosta_core::cpu::available_levels`, set with
+//! `cpu::set_cap`), each against a naive f64 oracle on random shapes: packed and skinny
+//! GEMMs, the generic GEMM entry point, the step linears in f32 and bf16, elementwise maps,
+//! and STA / windowed attention in sequence and step mode.
+//!
+//! An integration test so the process-wide cap cannot leak into the unit tests (a separate
+//! binary); the tests here take one lock, so they also never see each other's cap.
+
+use crosta_core::attention::{
+    sta_forward, sta_naive, window_attention_forward, window_attention_naive, StaCache,
+    StaStepConfig, StaStrategy,
+};
+use crosta_core::cpu::{self, Isa};
+use crosta_core::ops::activation::{gelu, gelu_f64};
+use crosta_core::ops::matmul::gemm_slices;
+use crosta_core::ops::packed::PackedMatrix;
+use crosta_core::ops::step_linear::{Epilogue, PackedLinear};
+use crosta_core::Tensor;
+use std::sync::Mutex;
+
+static CAP: Mutex<()> = Mutex::new(());
+
+/// Runs `f` once per available level with the cap set to it; restores the default after.
+fn each_level(mut f: impl FnMut(Isa)) {
+    let _guard = CAP.lock().unwrap_or_else(|e| e.into_inner());
+    for isa in cpu::available_levels() {
+        assert_eq!(cpu::set_cap(Some(isa)), isa);
+        assert_eq!(cpu::active(), isa);
+        assert_eq!(cpu::isa_name(), isa.name());
+        f(isa);
+    }
+    cpu::set_cap(None);
+}
+
+/// Deterministic uniform [-1, 1).
+fn rand(shape: &[usize], seed: u64) -> Tensor {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(7);
+    Tensor::from_fn(shape, |_| {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    })
+}
+
+/// `x · wᵀ` in f64, `x` `[m, k]`, `w` `[n, k]`.
+fn naive_xwt(x: &[f32], w: &[f32], m: usize, k: usize, n: usize) -> Vec<f64> {
+    let mut out = vec![0.0; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            out[i * n + j] = (0..k)
+                .map(|p| x[i * k + p] as f64 * w[j * k + p] as f64)
+                .sum();
+        }
+    }
+    out
+}
+
+fn assert_close(got: &[f32], want: &[f64], tol: f64, what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    for (i, (&g, &e)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g as f64 - e).abs() <= tol * (1.0 + e.abs()),
+            "{what}: [{i}] {g} vs {e}"
+        );
+    }
+}
+
+const SHAPES: &[(usize, usize, usize)] = &[
+    (1, 1, 1),
+    (1, 17, 33),
+    (3, 5, 7),
+    (7, 300, 65),
+    (16, 64, 40),
+    (25, 257, 97),
+    (150, 70, 31),
+    (64, 512, 512),
+];
+
+#[test]
+fn gemms_match_oracle_at_every_level() {
+    each_level(|isa| {
+        for (t, &(m, k, n)) in SHAPES.iter().enumerate() {
+            let x = rand(&[m, k], t as u64);
+            let w = rand(&[n, k], 50 + t as u64);
+            let want = naive_xwt(x.data(), w.data(), m, k, n);
+            let tol = 1e-5 * (k as f64).sqrt().max(1.0);
+            let mut out = vec![f32::NAN; m * n];
+            PackedMatrix::pack(&w).matmul_into(x.data(), m, &mut out, false);
+            assert_close(&out, &want, tol, &format!("{isa} packed {m}x{k}x{n}"));
+            // The generic entry (resolves to the skinny, packed or faer backend by shape),
+            // with w as [n, k] (tb) and as [k, n].
+            let mut out = vec![f32::NAN; m * n];
+            gemm_slices(&mut out, x.data(), w.data(), m, k, n, false, true, false);
+            assert_close(&out, &want, tol, &format!("{isa} gemm tb {m}x{k}x{n}"));
+            let wt = w.t();
+            let mut out = vec![f32::NAN; m * n];
+            gemm_slices(&mut out, x.data(), wt.data(), m, k, n, false, false, false);
+            assert_close(&out, &want, tol, &format!("{isa} gemm {m}x{k}x{n}"));
+        }
+    });
+}
+
+#[test]
+fn step_linears_match_oracle_at_every_level() {
+    each_level(|isa| {
+        for (t, &(m, k, n)) in SHAPES.iter().enumerate() {
+            let x = rand(&[m, k], 200 + t as u64);
+            let w = rand(&[n, k], 300 + t as u64).map(|v| 0.1 * v);
+            let b = rand(&[n], 400 + t as u64);
+            let f32_lin = PackedLinear::new(&w, Some(&b));
+            let bf16_lin = f32_lin.to_bf16_panels();
+            // The bf16 oracle: the f32 product of the weights the layer holds.
+            let wr = bf16_lin.weight_rows();
+            for (lin, wv, name) in [
+                (&f32_lin, w.data().to_vec(), "f32"),
+                (&bf16_lin, wr, "bf16"),
+            ] {
+                let mut want = naive_xwt(x.data(), &wv, m, k, n);
+                for (i, v) in want.iter_mut().enumerate() {
+                    *v = gelu_f64(*v + b.data()[i % n] as f64);
+                }
+                // Strided output with a residual: y += GELU(x Wᵀ + b).
+                let ldy = n + 3;
+                let old: Vec<f32> = (0..m * ldy).map(|i| (i % 5) as f32 * 0.5).collect();
+                let mut y = old.clone();
+                lin.forward_into(x.data(), m, &mut y, ldy, Epilogue::Gelu, true);
+                let mut got = Vec::with_capacity(m * n);
+                for i in 0..m {
+                    for j in 0..ldy {
+                        let (g, o) = (y[i * ldy + j], old[i * ldy + j]);
+                        if j < n {
+                            got.push(g - o);
+                        } else {
+                            assert_eq!(g, o, "{isa} {name}: pad column ({i},{j}) written");
+                        }
+                    }
+                }
+                let tol = 1e-5 * (k as f64).sqrt().max(1.0);
+                assert_close(
+                    &got,
+                    &want,
+                    tol,
+                    &format!("{isa} {name} linear {m}x{k}x{n}"),
+                );
+            }
+        }
+    });
+}
+
+#[test]
+fn elementwise_matches_oracle_at_every_level() {
+    each_level(|isa| {
+        for n in [1, 7, 16, 33, 1000, 70_000] {
+            let x = rand(&[n], n as u64).map(|v| 4.0 * v);
+            let got = gelu(&x);
+            let want: Vec<f64> = x.data().iter().map(|&v| gelu_f64(v as f64)).collect();
+            assert_close(got.data(), &want, 1e-5, &format!("{isa} gelu n {n}"));
+        }
+    });
+}
+
+#[test]
+fn attention_matches_oracle_at_every_level() {
+    each_level(|isa| {
+        // (b, h, t, m, n, dk, ds, dv, k)
+        for &(b, h, tl, m, n, dk, ds, dv, k) in &[
+            (2, 2, 9, 3, 8, 16, 8, 3, 3),
+            (1, 2, 6, 8, 16, 64, 16, 64, 4),
+            (2, 1, 5, 8, 3, 3, 64, 16, 0),
+        ] {
+            let seed = (b * 1000 + tl * 10 + k) as u64;
+            let q = rand(&[b, h, tl, m, dk], seed);
+            let kk = rand(&[b, h, tl, n, dk], seed + 1);
+            let s = rand(&[b, h, tl, n, ds], seed + 2);
+            let v = rand(&[b, h, tl, n, dv], seed + 3);
+            let e = rand(&[h, k + 1, n, ds], seed + 4);
+            let want = sta_naive(&q, &kk, &s, &e, &v, k);
+            let rel = |a: &Tensor, w: &Tensor| {
+                let mx = w.data().iter().fold(1e-3f32, |m, x| m.max(x.abs()));
+                a.max_abs_diff(w) / mx
+            };
+            let seq = sta_forward(&q, &kk, &s, &e, &v, k);
+            assert!(rel(&seq, &want) < 1e-4, "{isa} sta sequence");
+            for strategy in [
+                StaStrategy::Recompute,
+                StaStrategy::Paper,
+                StaStrategy::Prefix,
+            ] {
+                let cfg = StaStepConfig {
+                    batch: b,
+                    heads: h,
+                    m,
+                    n,
+                    dk,
+                    ds,
+                    dv,
+                    history: k,
+                    strategy,
+                };
+                let mut cache = StaCache::new(cfg, &e);
+                for t in 0..tl {
+                    let at = |x: &Tensor| x.select(2, t);
+                    let o = cache.step(&at(&q), &at(&kk), &at(&s), &at(&v));
+                    let err = rel(&o, &want.select(2, t));
+                    assert!(err < 1e-4, "{isa} sta step {strategy:?} t {t}: {err:e}");
+                }
+            }
+            // Windowed attention over the same tokens (keys and values of width dk).
+            let vk = rand(&[b, h, tl, n, dk], seed + 5);
+            let (wo, _) = window_attention_forward(&q, &kk, &vk, k);
+            let wn = window_attention_naive(&q, &kk, &vk, k);
+            assert!(rel(&wo, &wn) < 1e-4, "{isa} window attention");
+        }
+    });
+}
