@@ -27,11 +27,13 @@ done
 PY="${CROSTA_PYTHON:-python3}"
 # Pins: DESIGN.md §7 (mplib 0.1.1 needs numpy<2).
 # h5py: `crosta dataset import-maniskill` (also a mani-skill dependency; pinned here explicitly).
-PINS=("mani-skill==3.0.1" "numpy<2" "safetensors" "torch" "h5py")
+# onnxruntime + onnx: `crosta bench policy --impls ort` (torch.onnx.export needs onnx; ml_dtypes
+# 0.5.4 is the newest onnx 1.23 accepts that still runs on numpy<2, a newer one pulls numpy 2).
+PINS=("mani-skill==3.0.1" "numpy<2" "safetensors" "torch" "h5py" "onnxruntime==1.32.0" "onnx==1.23.2" "ml_dtypes==0.5.4")
 STAMP="$VENV/.crosta-setup-stamp"
 WANT="pins=${PINS[*]}"
 
-if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$WANT" ] && "$VENV/bin/python" -c "import torch, safetensors, h5py" 2>/dev/null; then
+if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$WANT" ] && "$VENV/bin/python" -c "import torch, safetensors, h5py, onnxruntime, onnx" 2>/dev/null; then
   echo "setup-maniskill: venv at $VENV is up to date"
 else
   if [ ! -x "$VENV/bin/python" ]; then

@@ -24,6 +24,7 @@ CLI (used by the Rust tests and ``crosta bench policy``)::
 
     torch_twin.py run --ckpt F --inputs IN.safetensors --out OUT.safetensors [--mode seq,cached,window]
     torch_twin.py bench --ckpt F [--ckpt G …] --batches 1,64 [--threads 2] [--budget 0.5]
+        [--impls torch-window,torch-cached,ort] [--check CHECK.safetensors]
     torch_twin.py bench-train --ckpt F [--inputs BATCH.safetensors] [--threads 2] [--budget 3]
 
 Inputs tensors: ``proprio`` f32 [B,T,P], ``extero`` f32 [B,T,E] (if E > 0), ``rgb.<cam>`` u8
@@ -608,6 +609,167 @@ class WindowStepper:
         return self.model.forward_sequence(p, e, r, m)[:, -1]
 
 
+class ExportStep(nn.Module):
+    """One cached step of a decoder policy (sta / nohist / xattn, optionally ``Normalized``)
+    with every cache an explicit input and output, for ``torch.onnx.export``.
+
+    The rings are kept in lag order (slot l holds step t - l: the new entry is concatenated
+    in front and the oldest dropped), so no index depends on t; ``fill`` [L] marks the filled
+    slots (1.0) and masks the self-attention (xattn: the cross-attention too) over unfilled
+    ones; STA's unfilled A slots are zero and add nothing. Equal to ``model.step`` (checked
+    against crosta's actions by ``crosta bench policy --impls ort``). State observations only,
+    every extero present.
+
+    forward(proprio [B,P], extero [B,E] (E > 0), fill [L], *rings) -> (action [B,A], fill', *rings')
+    with per layer: sta (k, v, a, s), xattn (k, v, kz, vz).
+    """
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+        self.dec = model.inner if isinstance(model, Normalized) else model
+        if not isinstance(self.dec, DecoderPolicy) or self.dec.spec["cameras"]:
+            raise ValueError("ExportStep: decoder policies on state observations only")
+
+    def initial(self, b):
+        """Zero caches for batch ``b``: (fill, *rings)."""
+        cfg, dec = self.dec.cfg, self.dec
+        h, dh, L = cfg["n_heads"], cfg["d_model"] // cfg["n_heads"], cfg["history"] + 1
+        m, n = dec.spec["action_dim"], dec.encoder.n_tokens
+        rings = []
+        for _ in dec.blocks:
+            rings += [torch.zeros(b, h, L, m, dh), torch.zeros(b, h, L, m, dh)]
+            if dec.sta:
+                rings += [torch.zeros(b, h, L, m, n), torch.zeros(b, h, L, n, dh)]
+            else:
+                rings += [torch.zeros(b, h, L, n, dh), torch.zeros(b, h, L, n, dh)]
+        return (torch.zeros(L), *rings)
+
+    @staticmethod
+    def _push(ring, new):
+        return torch.cat([new.unsqueeze(2), ring[:, :, :-1]], 2)
+
+    def forward(self, proprio, *rest):
+        dec, cfg = self.dec, self.dec.cfg
+        h, k = cfg["n_heads"], cfg["history"]
+        has_ext = dec.spec["extero_dim"] > 0
+        extero = rest[0] if has_ext else None
+        fill, rings = (rest[1], rest[2:]) if has_ext else (rest[0], rest[1:])
+        if isinstance(self.model, Normalized):
+            proprio, extero = self.model._inputs(proprio, extero)
+        fill = torch.cat([torch.ones(1), fill[:-1]])
+        z = dec.encoder(*_seq1(proprio, extero, [], None))[:, 0]  # [B,N,d]
+        x = dec.input(proprio.unsqueeze(1))[:, 0]  # [B,M,d]
+        b, m = x.shape[0], x.shape[1]
+        n = z.shape[1]
+        out = []
+        for i, blk in enumerate(dec.blocks):
+            kr, vr, r2, r3 = rings[4 * i : 4 * i + 4]
+            sa = blk.self_attn
+            xn = blk.norm1(x)
+            kr, vr = self._push(kr, heads(sa.k(xn), h)), self._push(vr, heads(sa.v(xn), h))
+            dh = kr.shape[-1]
+            keep = (fill.repeat_interleave(m) > 0).unsqueeze(0)  # [1, L*m]
+            a = F.scaled_dot_product_attention(
+                heads(sa.q(xn), h), kr.reshape(b, h, -1, dh), vr.reshape(b, h, -1, dh), attn_mask=keep
+            )
+            x = x + sa.o(merge(a))
+            cr = blk.cross
+            q = heads(cr.q(blk.norm2(x)), h)  # [B,H,M,dh]
+            kz, vz = heads(cr.k(z), h), heads(cr.v(z), h)  # [B,H,N,dh]
+            if dec.sta:
+                s = heads(cr.s(z), h)
+                ar, sr = self._push(r2, q @ kz.transpose(-1, -2)), self._push(r3, s)
+                e = dec._lag(blk)  # [H,L,N,dh], lag order
+                ctx = torch.einsum("bhlmn,bhlnd->bhmd", ar, sr + e)
+                st = s + e[:, 0]
+                scale = 1.0 / math.sqrt(q.shape[-1] * s.shape[-1] * max(k, 1))
+                p = torch.softmax((ctx @ st.transpose(-1, -2)) * scale, -1)
+                a = p @ vz
+                out += [kr, vr, ar, sr]
+            else:
+                kzr, vzr = self._push(r2, kz), self._push(r3, vz)
+                ke, ve = dec._lag(blk)
+                kw = (kzr + ke).reshape(b, h, -1, dh)
+                vw = (vzr + ve).reshape(b, h, -1, dh)
+                a = F.scaled_dot_product_attention(q, kw, vw, attn_mask=(fill.repeat_interleave(n) > 0).unsqueeze(0))
+                out += [kr, vr, kzr, vzr]
+            x = x + cr.o(merge(a))
+            x = x + blk.ffn(blk.norm3(x))
+        y = dec.head(dec.norm(x)).squeeze(-1)
+        if isinstance(self.model, Normalized):
+            y = self.model._out(y)
+        return (y, fill, *out)
+
+
+class OrtStepper:
+    """``model``'s cached step exported to ONNX (``ExportStep``) and run by onnxruntime with
+    ``threads`` intra-op threads; ``step(proprio, extero)`` -> actions (numpy)."""
+
+    def __init__(self, model, b, threads, path):
+        import onnxruntime as ort
+
+        self.wrap = ExportStep(model).eval()
+        spec = self.wrap.dec.spec
+        self.has_ext = spec["extero_dim"] > 0
+        state = self.wrap.initial(b)
+        ex = [torch.zeros(b, spec["proprio_dim"])]
+        if self.has_ext:
+            ex.append(torch.zeros(b, spec["extero_dim"]))
+        self.in_names = ["proprio"] + (["extero"] if self.has_ext else []) + ["fill"]
+        self.in_names += [f"cache{i}" for i in range(len(state) - 1)]
+        out_names = ["action", "fill_out"] + [f"cache{i}_out" for i in range(len(state) - 1)]
+        # aten::rms_norm has no opset-17 export: spell RMSNorm out while exporting.
+        norms = [mod for mod in model.modules() if isinstance(mod, nn.RMSNorm)]
+        for mod in norms:
+            mod.forward = lambda x, mod=mod: x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + mod.eps) * mod.weight
+        try:
+            with torch.no_grad():
+                torch.onnx.export(
+                    self.wrap,
+                    tuple(ex) + tuple(state),
+                    path,
+                    input_names=self.in_names,
+                    output_names=out_names,
+                    opset_version=17,
+                    dynamo=False,
+                )
+        finally:
+            for mod in norms:
+                del mod.forward
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        self.state = [t.numpy() for t in state]
+
+    def step(self, proprio, extero):
+        feed = [proprio] + ([extero] if self.has_ext else []) + self.state
+        outs = self.sess.run(None, dict(zip(self.in_names, feed)))
+        self.state = outs[1:]
+        return outs[0]
+
+
+def _ort_check(model, path, threads, onnx_path, tol):
+    """Runs the ORT step over the observation sequence in ``path`` (``proprio`` [B,T,P],
+    ``extero``) and compares with crosta's ``actions`` [B,T,A] there; raises on a mismatch."""
+    from safetensors.torch import load_file
+
+    t = load_file(path)
+    p = t["proprio"].float().numpy()
+    e = t["extero"].float().numpy() if "extero" in t else None
+    want = t["actions"].float().numpy()
+    st = OrtStepper(model, p.shape[0], threads, onnx_path)
+    worst = 0.0
+    for i in range(p.shape[1]):
+        y = st.step(p[:, i], None if e is None else e[:, i])
+        worst = max(worst, float(abs(y - want[:, i]).max() / max(1e-3, float(abs(want[:, i]).max()))))
+    if not worst <= tol:
+        raise SystemExit(f"ort: actions differ from crosta's by {worst:.2e} relative (tolerance {tol:.0e})")
+    return worst
+
+
 def _inputs(model, path):
     from safetensors.torch import load_file
 
@@ -688,6 +850,25 @@ def cmd_bench(args):
                 torch.ones(b, dtype=torch.bool),
             )
             for imp in impls:
+                if imp == "ort":
+                    import tempfile
+
+                    check = dict(zip(args.labels.split(","), args.check.split(","))).get(label) if args.check else None
+                    with tempfile.TemporaryDirectory() as td:
+                        onnx_path = f"{td}/step.onnx"
+                        if check:
+                            err = _ort_check(model, check.replace("{b}", str(b)), args.threads, onnx_path, args.ort_tol)
+                            print(f"ort {cfg['arch']} {label} B={b}: actions match crosta's ({err:.1e} relative)", file=sys.stderr)
+                        st = OrtStepper(model, b, args.threads, onnx_path)
+                        pn = obs[0].numpy()
+                        en = None if obs[1] is None else obs[1].numpy()
+                        fn = lambda: st.step(pn, en)  # noqa: E731
+                        for _ in range(L + 2):
+                            fn()
+                        ms = _median_ms(fn, args.budget, args.min_reps, args.max_reps)
+                    rows.append({"arch": cfg["arch"], "config": label, "batch": b, "impl": imp, "median_ms": ms})
+                    print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+                    continue
                 with torch.inference_mode():
                     if imp == "torch-cached":
                         st = model.new_cache(b)
@@ -807,6 +988,12 @@ def main(argv=None):
     bp.add_argument("--budget", type=float, default=0.5, help="seconds per measurement")
     bp.add_argument("--min-reps", type=int, default=3)
     bp.add_argument("--max-reps", type=int, default=200)
+    bp.add_argument(
+        "--check",
+        default="",
+        help="ort: comma-separated per --labels, safetensors with proprio/extero [B,T,·] and crosta's actions [B,T,A] ({b}: batch)",
+    )
+    bp.add_argument("--ort-tol", type=float, default=1e-3, help="ort: max relative action error vs --check")
     tp = sub.add_parser("bench-train", help="training step time of one checkpoint, one JSON row")
     tp.add_argument("--ckpt", required=True)
     tp.add_argument("--inputs", default="", help="batch file of crosta bench train-one (default: random)")

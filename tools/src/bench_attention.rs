@@ -75,6 +75,9 @@ pub struct Row {
     /// Lag clamp R (lags ≥ R share E_R) when the kernel used one.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub lag_clamp: Option<usize>,
+    /// Where it ran (CPU model, crosta's kernel path).
+    #[serde(flatten)]
+    pub on: crate::experiment::machine::RunOn,
 }
 
 const D: usize = 512;
@@ -110,6 +113,7 @@ fn time_us(mut f: impl FnMut(), budget_s: f64, max_reps: usize) -> f64 {
 
 fn row(kernel: &str, mode: &str, batch: usize, k: usize, us: f64, t: Option<usize>) -> Row {
     Row {
+        on: crate::experiment::machine::RunOn::here(),
         kernel: kernel.into(),
         mode: mode.into(),
         batch,
@@ -297,6 +301,7 @@ fn torch_rows(
             serde_json::from_str(line).map_err(|e| format!("bad torch row {line}: {e}"))?;
         let g = |f: &str| v[f].as_u64().unwrap_or(0) as usize;
         rows.push(Row {
+            on: crate::experiment::machine::RunOn::here(),
             kernel: v["kernel"].as_str().unwrap_or("?").into(),
             mode: v["mode"].as_str().unwrap_or("?").into(),
             batch: g("batch"),

@@ -55,6 +55,9 @@ struct Row {
     threads: usize,
     variant: String,
     gflops: f64,
+    /// Where it ran (CPU model, crosta's kernel path).
+    #[serde(flatten)]
+    on: crate::experiment::machine::RunOn,
 }
 
 /// Default location of the torch script, fixed at compile time.
@@ -74,6 +77,7 @@ fn measure_here(quick: bool, all_backends: bool) -> Vec<Row> {
         let mut out = vec![0.0f32; m * n];
         let mut push = |variant: &str, secs: f64| {
             rows.push(Row {
+                on: crate::experiment::machine::RunOn::here(),
                 m,
                 k,
                 n,

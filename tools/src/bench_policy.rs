@@ -11,8 +11,13 @@
 //! on the tile unit; decoder archs), `crosta-exact` (StepMode::Exact:
 //! recompute over W(t); transformers only — tcn/lstm always recompute their core), `torch-window`
 //! (the twin's forward_sequence over W(t) each step), `torch-cached` (the twin's incremental
-//! stepper). Every row is one step on a warm state (k+1 steps taken first); crosta and torch both
-//! use 2 threads (torch.set_num_threads(2); crosta's pool as configured, `RAYON_NUM_THREADS`).
+//! stepper), `ort` (the twin's cached step exported with `torch.onnx.export`, caches as explicit
+//! inputs/outputs, run by onnxruntime with 2 intra-op threads; decoder archs on state
+//! observations; before timing, its actions over a 2(k+1)-step sequence are checked against
+//! crosta's, relative error ≤ 1e-3). Every row is one step on a warm state (k+1 steps taken
+//! first); crosta, torch and ORT all use 2 threads (torch.set_num_threads(2); crosta's pool as
+//! configured, `RAYON_NUM_THREADS`). Every row records the CPU model and crosta's ISA path
+//! (`crosta_core::cpu::isa_name`, capped by `CROSTA_ISA`).
 
 use crate::pyenv::{find_python, has_torch};
 use anyhow::{bail, Context, Result};
@@ -50,7 +55,7 @@ pub struct Args {
     #[arg(long)]
     pub no_torch: bool,
     /// Impls to time (comma-separated: crosta, crosta-bf16, crosta-exact, torch-window,
-    /// torch-cached; default all that apply).
+    /// torch-cached, ort; default all that apply).
     #[arg(long, value_delimiter = ',')]
     pub impls: Vec<String>,
     /// Time budget per row in seconds (default 0.6, quick 0.15; at most 500 reps per row).
@@ -79,6 +84,9 @@ pub struct Row {
     pub imp: String,
     /// Median latency of one step in milliseconds.
     pub median_ms: f64,
+    /// Where it ran (CPU model, crosta's kernel path).
+    #[serde(flatten)]
+    pub on: crate::experiment::machine::RunOn,
 }
 
 /// The paper's state-observation spec: P = 9, E = 30, A = 8.
@@ -202,6 +210,44 @@ fn crosta_ms_with(
     Ok(ms)
 }
 
+/// Writes `path`: an observation sequence of `steps` steps at batch `b` (`proprio`, `extero`
+/// `[B,T,·]`, all extero present) and crosta's Cached-mode actions for it (`actions`
+/// `[B,T,A]`), the reference the ORT export is checked against.
+fn write_ort_check(policy: &dyn Policy, b: usize, steps: usize, path: &Path) -> Result<()> {
+    let spec = policy.spec();
+    let (p, e, a) = (spec.proprio_dim, spec.extero_dim, spec.action_dim);
+    let mut st = policy.new_state(b).with_mode(StepMode::Cached);
+    let (mut pro, mut ext, mut act) = (
+        vec![0.0f32; b * steps * p],
+        vec![0.0f32; b * steps * e],
+        vec![0.0f32; b * steps * a],
+    );
+    for t in 0..steps {
+        let o = obs(spec, b, 100 + t as u64, t == 0);
+        let y = policy.step(&mut st, &o)?;
+        for i in 0..b {
+            let at = |w: usize| (i * steps + t) * w..(i * steps + t + 1) * w;
+            pro[at(p)].copy_from_slice(&o.proprio.data()[i * p..(i + 1) * p]);
+            if let Some(x) = &o.extero {
+                ext[at(e)].copy_from_slice(&x.data()[i * e..(i + 1) * e]);
+            }
+            act[at(a)].copy_from_slice(&y.data()[i * a..(i + 1) * a]);
+        }
+    }
+    let pro = crosta_core::Tensor::from_vec(pro, &[b, steps, p]);
+    let ext = crosta_core::Tensor::from_vec(ext, &[b, steps, e]);
+    let act = crosta_core::Tensor::from_vec(act, &[b, steps, a]);
+    let mut w = crosta_autograd::SafeWriter::new()
+        .f32("proprio", &pro)
+        .f32("actions", &act);
+    if e > 0 {
+        w = w.f32("extero", &ext);
+    }
+    w.write_atomic(path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
 fn twin_script() -> Option<PathBuf> {
     let mut c: Vec<PathBuf> = Vec::new();
     if let Ok(p) = std::env::var("CROSTA_TORCH_TWIN") {
@@ -212,9 +258,11 @@ fn twin_script() -> Option<PathBuf> {
     c.into_iter().find(|p| p.exists())
 }
 
-/// One case to time with torch: checkpoint, config label, batches, impls.
+/// One case to time with torch: checkpoint, config label, batches, impls (and for `ort`, the
+/// crosta reference sequence path, `{b}` standing for the batch).
 struct TorchCase {
     ckpt: PathBuf,
+    check: Option<String>,
     label: String,
     batches: Vec<usize>,
     impls: Vec<&'static str>,
@@ -245,6 +293,13 @@ fn torch_rows(py: &Path, case: &TorchCase, budget: f64, min_reps: usize) -> Resu
             &join(&case.impls.iter().map(|s| s.to_string()).collect::<Vec<_>>()),
         ])
         .args(["--threads", "2", "--budget", &budget.to_string()])
+        .args(
+            case.check
+                .as_deref()
+                .map(|c| ["--check", c])
+                .iter()
+                .flatten(),
+        )
         .args(["--min-reps", &min_reps.to_string()])
         .output()
         .with_context(|| format!("cannot run {}", py.display()))?;
@@ -254,6 +309,12 @@ fn torch_rows(py: &Path, case: &TorchCase, budget: f64, min_reps: usize) -> Resu
             "torch_twin.py bench failed: {}",
             err.lines().last().unwrap_or("")
         );
+    }
+    // The ORT reference check's verdict ("ort sta paper B=1: actions match crosta's …").
+    for l in String::from_utf8_lossy(&out.stderr).lines() {
+        if l.starts_with("ort ") {
+            eprintln!("{l}");
+        }
     }
     let text = String::from_utf8_lossy(&out.stdout);
     let line = text
@@ -271,10 +332,13 @@ fn print_table(rows: &[Row]) {
         "crosta-exact",
         "torch-window",
         "torch-cached",
+        "ort",
     ];
+    let on = crate::experiment::machine::RunOn::here();
+    println!("CPU {} · crosta ISA path {}", on.cpu_model, on.isa);
     println!(
-        "{:<7} {:<10} {:>5} {:>12} {:>12} {:>13} {:>13} {:>13}",
-        "arch", "config", "B", impls[0], impls[1], impls[2], impls[3], impls[4]
+        "{:<7} {:<10} {:>5} {:>12} {:>12} {:>13} {:>13} {:>13} {:>12}",
+        "arch", "config", "B", impls[0], impls[1], impls[2], impls[3], impls[4], impls[5]
     );
     let mut keys: Vec<(String, String, usize)> = Vec::new();
     for r in rows {
@@ -290,7 +354,7 @@ fn print_table(rows: &[Row]) {
                 .map_or("-".to_string(), |r| format!("{:.3} ms", r.median_ms))
         };
         println!(
-            "{:<7} {:<10} {:>5} {:>12} {:>12} {:>13} {:>13} {:>13}",
+            "{:<7} {:<10} {:>5} {:>12} {:>12} {:>13} {:>13} {:>13} {:>12}",
             arch,
             config,
             b,
@@ -298,7 +362,8 @@ fn print_table(rows: &[Row]) {
             cell(impls[1]),
             cell(impls[2]),
             cell(impls[3]),
-            cell(impls[4])
+            cell(impls[4]),
+            cell(impls[5])
         );
     }
 }
@@ -328,12 +393,13 @@ pub fn run(args: Args) -> Result<()> {
     if !(budget.is_finite() && budget >= 0.0) {
         bail!("--budget: expected seconds ≥ 0, got {budget}");
     }
-    const IMPLS: [&str; 5] = [
+    const IMPLS: [&str; 6] = [
         "crosta",
         "crosta-bf16",
         "crosta-exact",
         "torch-window",
         "torch-cached",
+        "ort",
     ];
     if let Some(bad) = args.impls.iter().find(|i| !IMPLS.contains(&i.as_str())) {
         bail!(
@@ -385,6 +451,7 @@ pub fn run(args: Args) -> Result<()> {
             let mut push = |imp: &str, ms: f64| {
                 eprintln!("{} {label} B={b} {imp}: {ms:.3} ms", arch.name());
                 rows.push(Row {
+                    on: crate::experiment::machine::RunOn::here(),
                     arch: arch.name().into(),
                     config: label.clone(),
                     batch: b,
@@ -439,12 +506,31 @@ pub fn run(args: Args) -> Result<()> {
         };
         let ckpt = dir.join(format!("{}-{label}.safetensors", arch.name()));
         save_policy(&ckpt, policy.as_ref(), &BTreeMap::new())?;
+        // ORT: the twin's cached step of a decoder on state observations, checked against
+        // crosta's actions over two windows first.
+        let ort = want("ort") && arch.is_decoder() && !image;
+        let check = ort.then(|| {
+            dir.join(format!("{}-{label}-check-{{b}}.safetensors", arch.name()))
+                .display()
+                .to_string()
+        });
+        if let Some(c) = &check {
+            for &(b, _) in &torch_impls {
+                let steps = 2 * (policy.config().history + 1);
+                write_ort_check(
+                    policy.as_ref(),
+                    b,
+                    steps,
+                    Path::new(&c.replace("{b}", &b.to_string())),
+                )?;
+            }
+        }
         // One twin call per impl set (torch-window only where recompute rows are timed).
         let mut groups: Vec<TorchCase> = Vec::new();
         for (b, window) in torch_impls {
-            let impls: Vec<&'static str> = ["torch-window", "torch-cached"]
+            let impls: Vec<&'static str> = ["torch-window", "torch-cached", "ort"]
                 .into_iter()
-                .filter(|&i| want(i) && (window || i != "torch-window"))
+                .filter(|&i| want(i) && (window || i != "torch-window") && (ort || i != "ort"))
                 .collect();
             if impls.is_empty() {
                 continue;
@@ -453,6 +539,7 @@ pub fn run(args: Args) -> Result<()> {
                 Some(g) => g.batches.push(b),
                 None => groups.push(TorchCase {
                     ckpt: ckpt.clone(),
+                    check: check.clone(),
                     label: label.clone(),
                     batches: vec![b],
                     impls,
@@ -486,4 +573,65 @@ pub fn run(args: Args) -> Result<()> {
         println!("wrote {} rows to {}", rows.len(), path.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The ORT reference file holds the observation sequence and the actions crosta takes on
+    /// it: re-stepping a fresh state on the stored observations gives the stored actions.
+    #[test]
+    fn ort_check_file_holds_crosta_actions() {
+        let spec = state_spec();
+        let cfg = ModelConfig::preset("small", Arch::Sta).unwrap();
+        let policy = build_policy(&cfg, &spec, 3).unwrap();
+        let dir = std::env::temp_dir().join(format!("crosta-ort-check-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("check.safetensors");
+        let (b, steps) = (2, 5);
+        write_ort_check(policy.as_ref(), b, steps, &path).unwrap();
+        let f = crosta_autograd::SafeFile::open(&path).unwrap();
+        let (pro, ext, act) = (
+            f.f32("proprio").unwrap(),
+            f.f32("extero").unwrap(),
+            f.f32("actions").unwrap(),
+        );
+        let a = spec.action_dim;
+        assert_eq!(act.shape(), &[b, steps, a]);
+        let mut st = policy.new_state(b).with_mode(StepMode::Cached);
+        for t in 0..steps {
+            let o = StepObs {
+                proprio: pro.select(1, t),
+                extero: Some(ext.select(1, t)),
+                rgb: vec![],
+                extero_present: vec![true; b],
+                episode_start: vec![t == 0; b],
+            };
+            let y = policy.step(&mut st, &o).unwrap();
+            assert!(y.max_abs_diff(&act.select(1, t)) == 0.0, "step {t}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn rows_record_cpu_model_and_isa() {
+        let r = Row {
+            on: crate::experiment::machine::RunOn::here(),
+            arch: "sta".into(),
+            config: "small".into(),
+            batch: 1,
+            imp: "ort".into(),
+            median_ms: 1.0,
+        };
+        let v: serde_json::Value = serde_json::to_value(&r).unwrap();
+        assert_eq!(v["isa"], crosta_core::cpu::isa_name());
+        assert!(v["cpu_model"].as_str().is_some_and(|s| !s.is_empty()));
+        // Rows from the twin (no machine fields) get this machine's.
+        let back: Row = serde_json::from_str(
+            r#"{"arch":"sta","config":"small","batch":1,"impl":"ort","median_ms":2.0}"#,
+        )
+        .unwrap();
+        assert_eq!(back.on, r.on);
+    }
 }

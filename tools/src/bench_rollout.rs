@@ -75,6 +75,9 @@ struct Row {
     policy_cpu_us_per_step: f64,
     /// CPU time of the whole process during env steps, per batch step.
     env_cpu_us_per_step: f64,
+    /// Where it ran (CPU model, crosta's kernel path).
+    #[serde(flatten)]
+    on: crate::experiment::machine::RunOn,
 }
 
 /// CPU seconds used so far by every thread of this process (0 where unsupported). Unlike wall
@@ -261,6 +264,7 @@ fn measure(
     let (tp, te) = (t.policy, t.env);
     let total = (tp + te).max(1e-12);
     Ok(Row {
+        on: crate::experiment::machine::RunOn::here(),
         env: a.env.clone(),
         policy: name.to_string(),
         camera: a.camera,

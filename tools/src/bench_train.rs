@@ -134,6 +134,9 @@ pub struct Row {
     pub median_ms: f64,
     /// Peak resident set size of the row's process in MiB (null where unknown).
     pub peak_rss_mb: Option<f64>,
+    /// Where it ran (CPU model, crosta's kernel path).
+    #[serde(flatten)]
+    pub on: crate::experiment::machine::RunOn,
 }
 
 /// The observation spec of `task`: a registry id, or `paper-state`.
@@ -241,6 +244,7 @@ pub fn run_one(a: OneArgs) -> Result<()> {
         eprintln!("first step loss {l}");
     }
     let row = Row {
+        on: crate::experiment::machine::RunOn::here(),
         arch: arch.name().into(),
         config: a.config.clone(),
         imp: "crosta".into(),
@@ -318,6 +322,7 @@ fn combine_rounds(rounds: &[Vec<Row>]) -> Vec<Row> {
             .filter_map(|o| o.peak_rss_mb)
             .fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x))));
         out.push(Row {
+            on: crate::experiment::machine::RunOn::here(),
             median_ms: median(&mut ms),
             peak_rss_mb: rss,
             ..r.clone()
@@ -587,6 +592,7 @@ mod tests {
 
     fn row(arch: &str, imp: &str, ms: f64, rss: f64) -> Row {
         Row {
+            on: crate::experiment::machine::RunOn::here(),
             arch: arch.into(),
             config: "small".into(),
             imp: imp.into(),
@@ -642,6 +648,7 @@ mod tests {
     #[test]
     fn rows_serialize_with_the_issue_field_names() {
         let r = Row {
+            on: crate::experiment::machine::RunOn::here(),
             arch: "sta".into(),
             config: "small".into(),
             imp: "crosta".into(),

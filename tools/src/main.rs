@@ -136,6 +136,21 @@ fn main() -> ExitCode {
             };
         }
     };
+    // CROSTA_ISA caps the kernels' instruction set (crosta_core::cpu): refuse a typo here
+    // rather than let the library ignore it with a warning.
+    match crosta_core::cpu::env_cap() {
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+        Ok(cap) => {
+            if let Some(note) = cap.and_then(crosta_core::cpu::isa::cap_note) {
+                eprintln!("note: {note}");
+            }
+            // Set here, so the library does not read (and warn about) the variable again.
+            crosta_core::cpu::set_cap(cap);
+        }
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -10,7 +10,8 @@ pub struct MachineInfo {
     pub git_commit: String,
     /// /proc/cpuinfo's first `model name`, or `unknown`.
     pub cpu_model: String,
-    /// The widest SIMD path the kernels dispatch to: `avx512`, `avx2+fma` or `baseline`.
+    /// The kernel path in use (`crosta_core::cpu::isa_name`): `scalar`, `avx2`, `avx512` or
+    /// `amx` (records before this commit say `avx2+fma` / `baseline` for avx2 / scalar).
     pub isa: String,
     /// Threads of the process's rayon pool.
     pub threads: usize,
@@ -53,19 +54,37 @@ pub fn cpu_model() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
-/// The SIMD level crosta's kernels pick at run time on this CPU.
+/// The kernel path crosta dispatches to now (`crosta_core::cpu::isa_name`: `scalar`,
+/// `avx2`, `avx512` or `amx`, after any `CROSTA_ISA` cap).
 pub fn isa() -> String {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return "avx512".into();
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            return "avx2+fma".into();
+    crosta_core::cpu::isa_name().into()
+}
+
+/// Where a bench row ran: the CPU model and crosta's kernel path (flattened into every
+/// `crosta bench` JSON row; torch/ORT rows of the same run get the same values).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct RunOn {
+    /// /proc/cpuinfo's `model name` ([`cpu_model`]).
+    #[serde(default = "cached_cpu_model")]
+    pub cpu_model: String,
+    /// crosta's kernel path ([`isa`]).
+    #[serde(default = "isa")]
+    pub isa: String,
+}
+
+fn cached_cpu_model() -> String {
+    static MODEL: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    MODEL.get_or_init(cpu_model).clone()
+}
+
+impl RunOn {
+    /// This machine, now.
+    pub fn here() -> RunOn {
+        RunOn {
+            cpu_model: cached_cpu_model(),
+            isa: isa(),
         }
     }
-    "baseline".into()
 }
 
 impl MachineInfo {

@@ -12,7 +12,7 @@ mod cell;
 mod cell_run;
 mod data;
 mod figures;
-mod machine;
+pub(crate) mod machine;
 mod progress;
 mod records;
 mod report;
