@@ -1,6 +1,6 @@
 //! Every dispatch level this CPU supports (`crosta_core::cpu::available_levels`, set with
 //! `cpu::set_cap`), each against a naive f64 oracle on random shapes: packed and skinny
-//! GEMMs, the generic GEMM entry point, the step linears in f32 and bf16, elementwise maps,
+//! GEMMs, the generic GEMM entry point, the step linears in f32, bf16 and int8, elementwise maps,
 //! and STA / windowed attention in sequence and step mode.
 //!
 //! An integration test so the process-wide cap cannot leak into the unit tests (a separate

@@ -190,16 +190,13 @@ impl Encoder {
 }
 
 impl Encoder {
-    /// Packs the step-mode snapshot (weights as of now; bf16-rounded MLP weights when `bf16`).
-    pub fn step_weights(&self, s: &ParamStore, bf16: bool) -> EncoderStep {
-        let pk = |l: &Linear| {
-            let p = l.packed(s);
-            if bf16 {
-                p.to_bf16()
-            } else {
-                p
-            }
-        };
+    /// Packs the step-mode snapshot (weights as of now; MLP weights in `fmt`).
+    pub fn step_weights(
+        &self,
+        s: &ParamStore,
+        fmt: crosta_core::ops::step_linear::WeightFormat,
+    ) -> EncoderStep {
+        let pk = |l: &Linear| l.packed(s).into_format(fmt);
         let pair = |m: &Mlp| (pk(&m.l0), pk(&m.l2));
         EncoderStep {
             proprio: pair(&self.proprio),

@@ -64,6 +64,7 @@ pub struct EpisodeState {
     pub record_attention: bool,
     mode: StepMode,
     bf16_weights: bool,
+    int8_weights: bool,
     pub(crate) window: ObsWindow,
     /// Architecture-specific caches.
     pub(crate) inner: Box<dyn Any + Send>,
@@ -78,6 +79,7 @@ impl EpisodeState {
             record_attention: false,
             mode: StepMode::Exact,
             bf16_weights: false,
+            int8_weights: false,
             window: ObsWindow::new(num_envs, history + 1),
             inner,
         }
@@ -110,6 +112,35 @@ impl EpisodeState {
     /// Whether Cached steps use bf16 weights ([`EpisodeState::with_bf16_weights`]).
     pub fn bf16_weights(&self) -> bool {
         self.bf16_weights
+    }
+
+    /// Opt-in (call before the first step): Cached steps of the decoder policies read int8
+    /// copies of the linear weights with one f32 scale per output channel
+    /// (`PackedLinear::to_int8`: each weight moves by at most max|row|/254; activations,
+    /// biases and all sums stay f32): a quarter of the weight bytes per step. Actions differ
+    /// from f32 by quantization only (`transformer::tests` bounds the difference at
+    /// 1e-2·(1 + max |action|), measured 2.9e-3). Wins over [`Self::with_bf16_weights`] when
+    /// both are set; other archs and Exact mode ignore it.
+    pub fn with_int8_weights(mut self, on: bool) -> EpisodeState {
+        self.int8_weights = on;
+        self
+    }
+
+    /// Whether Cached steps use int8 weights ([`EpisodeState::with_int8_weights`]).
+    pub fn int8_weights(&self) -> bool {
+        self.int8_weights
+    }
+
+    /// The weight format of Cached steps: int8, bf16 or f32.
+    pub fn weight_format(&self) -> crosta_core::ops::step_linear::WeightFormat {
+        use crosta_core::ops::step_linear::WeightFormat;
+        if self.int8_weights {
+            WeightFormat::Int8
+        } else if self.bf16_weights {
+            WeightFormat::Bf16
+        } else {
+            WeightFormat::F32
+        }
     }
 
     /// The caches as `T` (panics on a state made by another policy kind: a caller bug).

@@ -23,7 +23,7 @@ use crate::policy::{
 use crate::xattn::{xattn_seq, XattnCache};
 use crosta_autograd::{Graph, ParamId, ParamStore, Var};
 use crosta_core::attention::{to_heads, KvCache, StaCache, StaStepConfig, StaStrategy};
-use crosta_core::ops::step_linear::{Epilogue, PackedLinear};
+use crosta_core::ops::step_linear::{Epilogue, PackedLinear, WeightFormat};
 use crosta_core::rng::Rng;
 use crosta_core::{EnvSpec, Tensor};
 
@@ -301,10 +301,10 @@ impl Policy for DecoderPolicy {
         let steps = state.steps.clone();
         let record = state.record_attention;
         let num_envs = state.num_envs;
-        let bf16 = state.bf16_weights();
+        let fmt = state.weight_format();
         let st: &mut DecState = state.inner_mut();
         if !st.built {
-            self.build_caches(st, num_envs, bf16);
+            self.build_caches(st, num_envs, fmt);
         }
         for &e in &reset {
             for kv in &mut st.kv {
@@ -331,7 +331,7 @@ impl Policy for DecoderPolicy {
 
 impl DecoderPolicy {
     /// Allocates the step caches of every layer (snapshots of the lag embeddings inside).
-    fn build_caches(&self, st: &mut DecState, num_envs: usize, bf16: bool) {
+    fn build_caches(&self, st: &mut DecState, num_envs: usize, fmt: WeightFormat) {
         let g = Graph::inference();
         let c = Ctx {
             g: &g,
@@ -375,15 +375,15 @@ impl DecoderPolicy {
                 ));
             }
         }
-        st.net = Some(self.fast_net(num_envs, bf16));
+        st.net = Some(self.fast_net(num_envs, fmt));
         st.built = true;
     }
 
     /// Packs the step-mode network for `b` envs (a snapshot of the parameters; linear weights
-    /// rounded to bf16 when `bf16`).
-    fn fast_net(&self, b: usize, bf16: bool) -> FastNet {
+    /// in `fmt`: bf16-rounded or int8-quantized copies, or f32).
+    fn fast_net(&self, b: usize, fmt: WeightFormat) -> FastNet {
         let s = &self.store;
-        let cvt = |p: PackedLinear| if bf16 { p.to_bf16() } else { p };
+        let cvt = |p: PackedLinear| p.into_format(fmt);
         let pk = |l: &Linear| cvt(l.packed(s));
         let pc = |ls: &[Linear]| cvt(Linear::packed_cat(ls, s));
         let v = |id: ParamId| s.value(id).data().to_vec();
@@ -430,7 +430,7 @@ impl DecoderPolicy {
         let hm = || Tensor::zeros(&[b, h, m, dh]);
         let hn = || Tensor::zeros(&[b, h, n, dh]);
         FastNet {
-            enc: self.enc.step_weights(s, bf16),
+            enc: self.enc.step_weights(s, fmt),
             in_proj: pk(&self.in_proj),
             joint_emb: v(self.joint_emb),
             blocks,
@@ -729,7 +729,8 @@ impl DecoderPolicy {
 #[cfg(test)]
 mod tests {
     use crate::config::{Arch, ModelConfig};
-    use crate::policy::{build_policy, StepMode, StepObs};
+    use crate::policy::{build_policy, EpisodeState, StepMode, StepObs};
+    use crosta_core::ops::step_linear::WeightFormat;
     use crosta_core::rng::{normal_tensor, Rng};
     use crosta_core::EnvSpec;
 
@@ -737,39 +738,65 @@ mod tests {
     /// max |Δaction| ≤ `BF16_TOL` · (1 + max |action|) (measured ≈ 1.5e-3).
     const BF16_TOL: f32 = 5e-3;
 
+    /// Stated tolerance of int8 weights vs f32 (Cached steps, `small` preset, random init):
+    /// max |Δaction| ≤ `INT8_TOL` · (1 + max |action|) (measured ≈ 2.9e-3).
+    const INT8_TOL: f32 = 1e-2;
+
+    /// Max over 20 Cached steps (B = 2, a ragged extero mask) of |Δaction| / (1 + max |action|)
+    /// between f32 weights and the state `reduced` makes, and whether any action differed.
+    fn reduced_weight_gap(
+        arch: Arch,
+        reduced: impl Fn(EpisodeState) -> EpisodeState,
+    ) -> (f32, bool) {
+        let spec = EnvSpec::paper_state("t");
+        let cfg = ModelConfig::preset("small", arch).unwrap();
+        let p = build_policy(&cfg, &spec, 4).unwrap();
+        let b = 2;
+        let mut f32s = p.new_state(b).with_mode(StepMode::Cached);
+        let mut low = reduced(p.new_state(b).with_mode(StepMode::Cached));
+        let mut rng = Rng::new(9);
+        let (mut worst, mut differs) = (0.0f32, false);
+        for t in 0..20 {
+            let obs = StepObs {
+                proprio: normal_tensor(&mut rng, &[b, 9], 0.0, 1.0),
+                extero: Some(normal_tensor(&mut rng, &[b, 30], 0.0, 1.0)),
+                rgb: Vec::new(),
+                extero_present: vec![t % 7 != 3; b],
+                episode_start: vec![t == 0; b],
+            };
+            let y = p.step(&mut f32s, &obs).unwrap();
+            let yl = p.step(&mut low, &obs).unwrap();
+            let scale = 1.0 + y.data().iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let d = y.max_abs_diff(&yl);
+            worst = worst.max(d / scale);
+            differs |= d > 0.0;
+        }
+        (worst, differs)
+    }
+
     /// bf16 weights change the actions by rounding only: close to f32, but not identical.
     #[test]
     fn bf16_weights_stay_close_to_f32() {
-        let spec = EnvSpec::paper_state("t");
         for arch in [Arch::Sta, Arch::Xattn] {
-            let cfg = ModelConfig::preset("small", arch).unwrap();
-            let p = build_policy(&cfg, &spec, 4).unwrap();
-            let b = 2;
-            let mut f32s = p.new_state(b).with_mode(StepMode::Cached);
-            let mut bf16 = p
-                .new_state(b)
-                .with_mode(StepMode::Cached)
-                .with_bf16_weights(true);
-            let mut rng = Rng::new(9);
-            let (mut worst, mut differs) = (0.0f32, false);
-            for t in 0..20 {
-                let obs = StepObs {
-                    proprio: normal_tensor(&mut rng, &[b, 9], 0.0, 1.0),
-                    extero: Some(normal_tensor(&mut rng, &[b, 30], 0.0, 1.0)),
-                    rgb: Vec::new(),
-                    extero_present: vec![t % 7 != 3; b],
-                    episode_start: vec![t == 0; b],
-                };
-                let y = p.step(&mut f32s, &obs).unwrap();
-                let yb = p.step(&mut bf16, &obs).unwrap();
-                let scale = 1.0 + y.data().iter().fold(0.0f32, |m, v| m.max(v.abs()));
-                let d = y.max_abs_diff(&yb);
-                worst = worst.max(d / scale);
-                differs |= d > 0.0;
-            }
+            let (worst, differs) = reduced_weight_gap(arch, |s| s.with_bf16_weights(true));
             eprintln!("{arch:?}: bf16 vs f32 max |Δ|/(1+max|y|) = {worst:.2e}");
             assert!(worst <= BF16_TOL, "{arch:?}: bf16 off by {worst}");
             assert!(differs, "{arch:?}: bf16 flag had no effect");
+        }
+    }
+
+    /// int8 weights (per-output-channel scales) change the actions by quantization only.
+    #[test]
+    fn int8_weights_stay_close_to_f32() {
+        for arch in [Arch::Sta, Arch::Xattn, Arch::Nohist] {
+            let (worst, differs) = reduced_weight_gap(arch, |s| {
+                let s = s.with_int8_weights(true);
+                assert_eq!(s.weight_format(), WeightFormat::Int8);
+                s
+            });
+            eprintln!("{arch:?}: int8 vs f32 max |Δ|/(1+max|y|) = {worst:.2e}");
+            assert!(worst <= INT8_TOL, "{arch:?}: int8 off by {worst}");
+            assert!(differs, "{arch:?}: int8 flag had no effect");
         }
     }
 }

@@ -46,6 +46,9 @@ pub struct EvalOptions {
     pub step_mode: StepMode,
     /// Cached steps of the decoder policies in bf16 (`EpisodeState::with_bf16_weights`).
     pub bf16_weights: bool,
+    /// Cached steps of the decoder policies with int8 weights
+    /// (`EpisodeState::with_int8_weights`).
+    pub int8_weights: bool,
 }
 
 impl Default for EvalOptions {
@@ -59,6 +62,7 @@ impl Default for EvalOptions {
             history: None,
             step_mode: StepMode::Exact,
             bf16_weights: false,
+            int8_weights: false,
         }
     }
 }
@@ -196,7 +200,9 @@ pub fn evaluate(policy: &dyn Policy, env_id: &str, opts: &EvalOptions) -> Bridge
         if let Some(k) = opts.history {
             runner = runner.with_history(k)?;
         }
-        runner = runner.with_bf16_weights(opts.bf16_weights);
+        runner = runner
+            .with_bf16_weights(opts.bf16_weights)
+            .with_int8_weights(opts.int8_weights);
         let t0 = Instant::now();
         let stats = venv.evaluate(&mut runner, opts.episodes)?;
         total_secs += t0.elapsed().as_secs_f64();
@@ -285,6 +291,7 @@ mod tests {
             history: Some(1),
             step_mode: StepMode::Cached,
             bf16_weights: true,
+            int8_weights: false,
         };
         let r = evaluate(p.as_ref(), "planar-peg", &opts).unwrap();
         assert_eq!(r.episodes, 6);

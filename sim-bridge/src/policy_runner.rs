@@ -228,7 +228,8 @@ impl<'p> PolicyRunner<'p> {
                 .policy
                 .new_state(self.num_envs)
                 .with_mode(StepMode::Cached)
-                .with_bf16_weights(self.state.bf16_weights());
+                .with_bf16_weights(self.state.bf16_weights())
+                .with_int8_weights(self.state.int8_weights());
             self.history = Some(HistoryReplay {
                 k,
                 rings: vec![VecDeque::new(); self.num_envs],
@@ -242,6 +243,14 @@ impl<'p> PolicyRunner<'p> {
     pub fn with_bf16_weights(mut self, on: bool) -> Self {
         let st = std::mem::replace(&mut self.state, self.policy.new_state(self.num_envs));
         self.state = st.with_bf16_weights(on);
+        self
+    }
+
+    /// Opt-in int8 Cached steps (`EpisodeState::with_int8_weights`). Call before the first
+    /// action.
+    pub fn with_int8_weights(mut self, on: bool) -> Self {
+        let st = std::mem::replace(&mut self.state, self.policy.new_state(self.num_envs));
+        self.state = st.with_int8_weights(on);
         self
     }
 

@@ -8,7 +8,8 @@
 //!
 //! Impls: `crosta` (StepMode::Cached: KV / STA caches), `crosta-bf16` (the same with the opt-in
 //! bf16 step, `EpisodeState::with_bf16_weights`: bf16 weights, and on AMX CPUs bf16 activations
-//! on the tile unit; decoder archs), `crosta-exact` (StepMode::Exact:
+//! on the tile unit; decoder archs), `crosta-int8` (the opt-in int8 step,
+//! `EpisodeState::with_int8_weights`; decoder archs), `crosta-exact` (StepMode::Exact:
 //! recompute over W(t); transformers only — tcn/lstm always recompute their core), `torch-window`
 //! (the twin's forward_sequence over W(t) each step), `torch-cached` (the twin's incremental
 //! stepper), `ort` (the twin's cached step exported with `torch.onnx.export`, caches as explicit
@@ -21,6 +22,7 @@
 
 use crate::pyenv::{find_python, has_torch};
 use anyhow::{bail, Context, Result};
+use crosta_core::ops::step_linear::WeightFormat;
 use crosta_core::rng::{normal_tensor, Rng};
 use crosta_core::{CameraSpec, EnvSpec, TensorU8};
 use crosta_models::{build_policy, save_policy, Arch, ModelConfig, Policy, StepMode, StepObs};
@@ -54,8 +56,8 @@ pub struct Args {
     /// Skip the PyTorch rows.
     #[arg(long)]
     pub no_torch: bool,
-    /// Impls to time (comma-separated: crosta, crosta-bf16, crosta-exact, torch-window,
-    /// torch-cached, ort; default all that apply).
+    /// Impls to time (comma-separated: crosta, crosta-bf16, crosta-int8, crosta-exact,
+    /// torch-window, torch-cached, ort; default all that apply).
     #[arg(long, value_delimiter = ',')]
     pub impls: Vec<String>,
     /// Time budget per row in seconds (default 0.6, quick 0.15; at most 500 reps per row).
@@ -168,15 +170,16 @@ fn crosta_ms(
     min_reps: usize,
     cpu: bool,
 ) -> Result<f64> {
-    crosta_ms_with(policy, b, mode, false, budget, min_reps, cpu)
+    crosta_ms_with(policy, b, mode, WeightFormat::F32, budget, min_reps, cpu)
 }
 
-/// [`crosta_ms`] with the opt-in bf16 weights (`EpisodeState::with_bf16_weights`).
+/// [`crosta_ms`] with the opt-in bf16 or int8 weights (`EpisodeState::with_bf16_weights`,
+/// `with_int8_weights`).
 fn crosta_ms_with(
     policy: &dyn Policy,
     b: usize,
     mode: StepMode,
-    bf16: bool,
+    format: WeightFormat,
     budget: f64,
     min_reps: usize,
     cpu: bool,
@@ -184,7 +187,11 @@ fn crosta_ms_with(
     let spec = policy.spec();
     let first = obs(spec, b, 1, true);
     let next = obs(spec, b, 2, false);
-    let mut st = policy.new_state(b).with_mode(mode).with_bf16_weights(bf16);
+    let mut st = policy
+        .new_state(b)
+        .with_mode(mode)
+        .with_bf16_weights(format == WeightFormat::Bf16)
+        .with_int8_weights(format == WeightFormat::Int8);
     policy.step(&mut st, &first)?;
     for _ in 0..policy.config().history {
         policy.step(&mut st, &next)?;
@@ -203,7 +210,11 @@ fn crosta_ms_with(
         eprintln!(
             "  {} B={b} {mode:?}{}: cpu {:.3} ms/step (all threads, {reps} steps), min wall {min:.3} ms",
             policy.config().arch.name(),
-            if bf16 { " bf16" } else { "" },
+            match format {
+                WeightFormat::F32 => "",
+                WeightFormat::Bf16 => " bf16",
+                WeightFormat::Int8 => " int8",
+            },
             (c1 - c0) as f64 / 1e6 / reps as f64
         );
     }
@@ -329,6 +340,7 @@ fn print_table(rows: &[Row]) {
     let impls = [
         "crosta",
         "crosta-bf16",
+        "crosta-int8",
         "crosta-exact",
         "torch-window",
         "torch-cached",
@@ -337,8 +349,8 @@ fn print_table(rows: &[Row]) {
     let on = crate::experiment::machine::RunOn::here();
     println!("CPU {} · crosta ISA path {}", on.cpu_model, on.isa);
     println!(
-        "{:<7} {:<10} {:>5} {:>12} {:>12} {:>13} {:>13} {:>13} {:>12}",
-        "arch", "config", "B", impls[0], impls[1], impls[2], impls[3], impls[4], impls[5]
+        "{:<7} {:<10} {:>5} {:>12} {:>12} {:>12} {:>13} {:>13} {:>13} {:>12}",
+        "arch", "config", "B", impls[0], impls[1], impls[2], impls[3], impls[4], impls[5], impls[6]
     );
     let mut keys: Vec<(String, String, usize)> = Vec::new();
     for r in rows {
@@ -354,7 +366,7 @@ fn print_table(rows: &[Row]) {
                 .map_or("-".to_string(), |r| format!("{:.3} ms", r.median_ms))
         };
         println!(
-            "{:<7} {:<10} {:>5} {:>12} {:>12} {:>13} {:>13} {:>13} {:>12}",
+            "{:<7} {:<10} {:>5} {:>12} {:>12} {:>12} {:>13} {:>13} {:>13} {:>12}",
             arch,
             config,
             b,
@@ -363,7 +375,8 @@ fn print_table(rows: &[Row]) {
             cell(impls[2]),
             cell(impls[3]),
             cell(impls[4]),
-            cell(impls[5])
+            cell(impls[5]),
+            cell(impls[6])
         );
     }
 }
@@ -393,9 +406,10 @@ pub fn run(args: Args) -> Result<()> {
     if !(budget.is_finite() && budget >= 0.0) {
         bail!("--budget: expected seconds ≥ 0, got {budget}");
     }
-    const IMPLS: [&str; 6] = [
+    const IMPLS: [&str; 7] = [
         "crosta",
         "crosta-bf16",
+        "crosta-int8",
         "crosta-exact",
         "torch-window",
         "torch-cached",
@@ -479,7 +493,21 @@ pub fn run(args: Args) -> Result<()> {
                         policy.as_ref(),
                         b,
                         StepMode::Cached,
-                        true,
+                        WeightFormat::Bf16,
+                        budget,
+                        min_reps,
+                        args.cpu,
+                    )?,
+                );
+            }
+            if arch.is_decoder() && want("crosta-int8") {
+                push(
+                    "crosta-int8",
+                    crosta_ms_with(
+                        policy.as_ref(),
+                        b,
+                        StepMode::Cached,
+                        WeightFormat::Int8,
                         budget,
                         min_reps,
                         args.cpu,

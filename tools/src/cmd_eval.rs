@@ -46,6 +46,10 @@ pub struct Args {
     /// to bf16; actions within ~2e-3 of f32); needs `--step-mode cached`.
     #[arg(long)]
     bf16: bool,
+    /// Cached steps with int8 weights (sta, nohist, xattn; per-output-channel scales,
+    /// activations f32; actions within ~3e-3 of f32); needs `--step-mode cached`.
+    #[arg(long, conflicts_with = "bf16")]
+    int8: bool,
     /// Write the report as JSON to FILE.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
@@ -71,6 +75,9 @@ pub fn run(a: Args) -> Result<()> {
     if a.bf16 && step_mode != crosta_models::StepMode::Cached {
         anyhow::bail!("--bf16 applies to cached steps only; add --step-mode cached");
     }
+    if a.int8 && step_mode != crosta_models::StepMode::Cached {
+        anyhow::bail!("--int8 applies to cached steps only; add --step-mode cached");
+    }
     let policy = crosta_models::load_policy(&a.ckpt)
         .with_context(|| format!("loading checkpoint {}", a.ckpt.display()))?;
     let max_steps = step_limit(policy.as_ref(), &a.env, a.max_steps);
@@ -83,6 +90,7 @@ pub fn run(a: Args) -> Result<()> {
         history: a.history,
         step_mode,
         bf16_weights: a.bf16,
+        int8_weights: a.int8,
     };
     let r = evaluate(policy.as_ref(), &a.env, &opts)
         .with_context(|| format!("evaluating {} on {}", a.ckpt.display(), a.env))?;
@@ -94,6 +102,8 @@ pub fn run(a: Args) -> Result<()> {
         r.history,
         if a.bf16 {
             format!("{} (bf16)", r.step_mode)
+        } else if a.int8 {
+            format!("{} (int8)", r.step_mode)
         } else {
             r.step_mode.to_string()
         },

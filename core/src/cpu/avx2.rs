@@ -76,7 +76,6 @@ impl WeightLoad for Bf16 {
 /// int8 weights with one f32 scale per output column (`scales[j]` for the kernel's column
 /// `j`): `w = q · scale`.
 #[derive(Clone, Copy)]
-#[allow(dead_code)] // the int8 panels (ops::step_linear) use it
 pub(crate) struct I8 {
     /// Scale of the kernel's first column; 16 readable.
     pub scales: *const f32,

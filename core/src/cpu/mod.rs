@@ -6,6 +6,7 @@
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx2;
 pub mod isa;
+pub mod peak;
 pub(crate) mod simd;
 
 pub use isa::{active, available_levels, detected, env_cap, isa_name, set_cap, vector_isa, Isa};

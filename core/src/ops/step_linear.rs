@@ -42,6 +42,18 @@ pub enum Epilogue {
     Relu,
 }
 
+/// How a step linear holds its weight (biases and activations stay f32 in every format).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum WeightFormat {
+    /// f32 panels.
+    #[default]
+    F32,
+    /// bf16 ([`PackedLinear::to_bf16`]: AMX tiles where available, else widened panels).
+    Bf16,
+    /// int8 with per-output-channel scales ([`PackedLinear::to_int8`]).
+    Int8,
+}
+
 /// A `[out, in]` weight packed for the panel kernels, with its bias.
 #[derive(Clone, Debug)]
 pub struct PackedLinear {
@@ -51,13 +63,40 @@ pub struct PackedLinear {
     bias: Option<Vec<f32>>,
 }
 
-/// The weight: f32 or bf16 panels (same layout: `ceil(out/NR)` panels of `in × NR`), or bf16
-/// AMX B tiles (`ops::amx`).
+/// The weight: f32, bf16 or int8 panels (same layout: `ceil(out/NR)` panels of `in × NR`),
+/// or bf16 AMX B tiles (`ops::amx`).
 #[derive(Clone, Debug)]
 enum Panels {
     F32(PackedMatrix),
     Bf16(Vec<u16>),
+    /// int8 weights `q` with one scale per output column (`w[j, p] = q · scales[j]`; the
+    /// scales padded with zeros to whole panels).
+    Int8 {
+        q: Vec<i8>,
+        scales: Vec<f32>,
+    },
     Amx(AmxWeights),
+}
+
+/// Quantizes `w` `[n, k]` to int8 per output row (symmetric, round to nearest):
+/// `scale_j = max_p |w[j, p]| / 127`, `q = round(w / scale_j)`; each weight then moves by at
+/// most `scale_j / 2 = max_p |w[j, p]| / 254`. Returns `(q, scales)`.
+pub fn quantize_int8_rows(w: &[f32], n: usize, k: usize) -> (Vec<i8>, Vec<f32>) {
+    assert_eq!(w.len(), n * k, "quantize_int8_rows: {} ≠ {n}×{k}", w.len());
+    let mut q = vec![0i8; n * k];
+    let mut scales = vec![0.0f32; n];
+    for j in 0..n {
+        let row = &w[j * k..(j + 1) * k];
+        let amax = row.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let scale = amax / 127.0;
+        scales[j] = scale;
+        if scale > 0.0 && scale.is_finite() {
+            for (d, &v) in q[j * k..(j + 1) * k].iter_mut().zip(row) {
+                *d = (v / scale).round().clamp(-127.0, 127.0) as i8;
+            }
+        }
+    }
+    (q, scales)
 }
 
 impl PackedLinear {
@@ -114,7 +153,16 @@ impl PackedLinear {
         self.to_bf16_amx().unwrap_or_else(|| self.to_bf16_panels())
     }
 
-    /// bf16 weight panels, f32 activations (AVX-512 or portable kernels).
+    /// This layer in `format` (`F32` keeps it as it is).
+    pub fn into_format(self, format: WeightFormat) -> PackedLinear {
+        match format {
+            WeightFormat::F32 => self,
+            WeightFormat::Bf16 => self.to_bf16(),
+            WeightFormat::Int8 => self.to_int8(),
+        }
+    }
+
+    /// bf16 weight panels, f32 activations (AVX-512, AVX2 or portable kernels).
     pub fn to_bf16_panels(&self) -> PackedLinear {
         let w = match &self.w {
             Panels::Bf16(w) => w.clone(),
@@ -131,6 +179,29 @@ impl PackedLinear {
         }
     }
 
+    /// The same layer with int8 weights, one f32 scale per output channel
+    /// ([`quantize_int8_rows`]: each weight moves by at most `max_p |w[j, p]| / 254`); bias
+    /// and activations stay f32, products accumulate in f32 and are scaled per column at the
+    /// store: a quarter of the f32 bytes streamed per step.
+    pub fn to_int8(&self) -> PackedLinear {
+        let (n, k) = (self.out_f, self.in_f);
+        let (q_rows, row_scales) = quantize_int8_rows(&self.weight_rows(), n, k);
+        let units = n.div_ceil(NR);
+        let mut q = vec![0i8; units * k * NR];
+        for j in 0..n {
+            for p in 0..k {
+                q[(j / NR) * k * NR + p * NR + j % NR] = q_rows[j * k + p];
+            }
+        }
+        let mut scales = vec![0.0f32; units * NR];
+        scales[..n].copy_from_slice(&row_scales);
+        PackedLinear {
+            w: Panels::Int8 { q, scales },
+            bias: self.bias.clone(),
+            ..*self
+        }
+    }
+
     /// bf16 weights and activations on AMX tiles; `None` where AMX is unavailable.
     pub fn to_bf16_amx(&self) -> Option<PackedLinear> {
         amx::available().then(|| PackedLinear {
@@ -140,7 +211,8 @@ impl PackedLinear {
         })
     }
 
-    /// The weight as f32 `[out, in]` rows (bf16 values widened).
+    /// The weight as f32 `[out, in]` rows (bf16 values widened, int8 values times their
+    /// scales): the oracle's weights for this layer.
     pub fn weight_rows(&self) -> Vec<f32> {
         let (n, k) = (self.out_f, self.in_f);
         // Element (j, q) of a panel layout: panel j/NR, row q, column j%NR.
@@ -156,13 +228,22 @@ impl PackedLinear {
         match &self.w {
             Panels::F32(p) => unpanel(&|i| p.panels()[i]),
             Panels::Bf16(w) => unpanel(&|i| bf16_value(w[i])),
+            Panels::Int8 { q, scales } => unpanel(&|i| {
+                let j = (i / (k * NR)) * NR + i % NR;
+                q[i] as f32 * scales[j]
+            }),
             Panels::Amx(a) => a.unpack(),
         }
     }
 
     /// Whether the weight is held in bf16.
     pub fn is_bf16(&self) -> bool {
-        !matches!(self.w, Panels::F32(_))
+        matches!(self.w, Panels::Bf16(_) | Panels::Amx(_))
+    }
+
+    /// Whether the weight is held in int8 ([`Self::to_int8`]).
+    pub fn is_int8(&self) -> bool {
+        matches!(self.w, Panels::Int8 { .. })
     }
 
     /// Whether the product runs on AMX tiles (activations rounded to bf16 too).
@@ -393,6 +474,19 @@ impl PackedLinear {
                         acc,
                     ),
                     Panels::Amx(_) => unreachable!("AMX layers take forward_amx"),
+                    Panels::Int8 { q, scales } => int8_panel_gemm(
+                        isa,
+                        xa,
+                        k,
+                        mc,
+                        kc,
+                        q.as_ptr().add(off),
+                        scales.as_ptr().add(c0),
+                        NR.min(n - c0),
+                        ya,
+                        ldy,
+                        acc,
+                    ),
                     Panels::Bf16(w) => bf16_panel_gemm(
                         isa,
                         xa,
@@ -538,6 +632,46 @@ unsafe fn bf16_panel_gemm(
             for p in 0..k {
                 s += *a.add(i * lda + p) * bf16_value(*b.add(p * NR + j));
             }
+            let o = c.add(i * ldc + j);
+            *o = if acc { *o + s } else { s };
+        }
+    }
+}
+
+/// `c[..m, ..ncols] (+)= a[..m, ..k] · (q · diag(scales))` for one int8 panel slice `q`
+/// (`k × NR`, row stride NR; `scales` the NR column scales), products in f32. AVX2 + FMA
+/// kernel on AVX2 and AVX-512 machines (`crate::cpu::avx2`), portable loop otherwise.
+///
+/// # Safety
+/// Pointers cover the described ranges.
+#[allow(clippy::too_many_arguments)]
+unsafe fn int8_panel_gemm(
+    isa: Isa,
+    a: *const f32,
+    lda: usize,
+    m: usize,
+    k: usize,
+    q: *const i8,
+    scales: *const f32,
+    ncols: usize,
+    c: *mut f32,
+    ldc: usize,
+    acc: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if isa.vector() >= Isa::Avx2 {
+        let w = crate::cpu::avx2::I8 { scales };
+        crate::cpu::avx2::panel(w, a, lda, m, k, q, NR, NR, ncols, c, ldc, acc);
+        return;
+    }
+    let _ = isa;
+    for i in 0..m {
+        for j in 0..ncols {
+            let mut s = 0.0f32;
+            for p in 0..k {
+                s += *a.add(i * lda + p) * *q.add(p * NR + j) as f32;
+            }
+            let s = s * *scales.add(j);
             let o = c.add(i * ldc + j);
             *o = if acc { *o + s } else { s };
         }
@@ -753,6 +887,71 @@ mod tests {
         }
     }
 
+    /// int8 weights: each weight within max|row|/254 of the original (the stated
+    /// quantization bound), and the layer equals the f64 product of its dequantized weights
+    /// (`weight_rows`, the oracle), on the active path and the portable loop, with bias, GELU,
+    /// residual accumulate and a wider output stride; zero rows quantize to zero.
+    #[test]
+    fn int8_matches_naive_of_dequantized_weights() {
+        let mut rng = Rng::new(23);
+        for &(rows, k, n) in &[(1, 5, 3), (8, 512, 96), (13, 300, 65), (150, 70, 40)] {
+            let x = normal_tensor(&mut rng, &[rows, k], 0.0, 1.0);
+            let mut w = normal_tensor(&mut rng, &[n, k], 0.0, 0.1);
+            w.data_mut()[..k].fill(0.0); // an all-zero output channel
+            let b = normal_tensor(&mut rng, &[n], 0.0, 1.0);
+            let lin = PackedLinear::new(&w, Some(&b)).to_int8();
+            assert!(lin.is_int8() && !lin.is_bf16());
+            let wq = lin.weight_rows();
+            for j in 0..n {
+                let row = &w.data()[j * k..(j + 1) * k];
+                let amax = row.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                for (&a, &r) in row.iter().zip(&wq[j * k..(j + 1) * k]) {
+                    assert!((a - r).abs() <= amax / 254.0 * 1.0001, "row {j}: {a} → {r}");
+                }
+            }
+            assert!(wq[..k].iter().all(|&v| v == 0.0));
+            let wq = Tensor::from_vec(wq, &[n, k]);
+            let want = naive(&x, &wq, Some(&b), Epilogue::Gelu);
+            let tol = 1e-4 * (k as f64).sqrt().max(1.0);
+            let ldy = n + 2;
+            let old: Vec<f32> = (0..rows * ldy).map(|i| (i % 5) as f32 * 0.5).collect();
+            let mut y = old.clone();
+            lin.forward_into(x.data(), rows, &mut y, ldy, Epilogue::Gelu, true);
+            for i in 0..rows {
+                for j in 0..ldy {
+                    let (g, o) = (y[i * ldy + j] as f64, old[i * ldy + j] as f64);
+                    let e = if j < n { want[i * n + j] + o } else { o };
+                    assert!((g - e).abs() <= tol, "{rows}x{k}x{n} ({i},{j}) {g} vs {e}");
+                }
+            }
+            // Portable fallback on the same panels.
+            if let Panels::Int8 { q, scales } = &lin.w {
+                let mut out = vec![0.0f32; rows * n];
+                for pnl in 0..n.div_ceil(NR) {
+                    unsafe {
+                        int8_panel_gemm(
+                            Isa::Scalar,
+                            x.data().as_ptr(),
+                            k,
+                            rows,
+                            k,
+                            q.as_ptr().add(pnl * k * NR),
+                            scales.as_ptr().add(pnl * NR),
+                            NR.min(n - pnl * NR),
+                            out.as_mut_ptr().add(pnl * NR),
+                            n,
+                            false,
+                        )
+                    };
+                }
+                let want = naive(&x, &wq, None, Epilogue::None);
+                for (i, (&g, &e)) in out.iter().zip(&want).enumerate() {
+                    assert!((g as f64 - e).abs() <= tol, "scalar [{i}] {g} vs {e}");
+                }
+            }
+        }
+    }
+
     /// AMX: equals the f64 product of the bf16-rounded input and weight, with bias, GELU,
     /// residual accumulate and a wider output stride, on shapes with remainders and one large
     /// enough to split over threads (skipped where AMX is unavailable).
@@ -859,6 +1058,7 @@ mod timing {
                 .collect();
             let lins: Vec<PackedLinear> = ws.iter().map(|w| PackedLinear::new(w, None)).collect();
             let bf16s: Vec<PackedLinear> = lins.iter().map(|l| l.to_bf16_panels()).collect();
+            let int8s: Vec<PackedLinear> = lins.iter().map(|l| l.to_int8()).collect();
             let mut y = vec![0.0f32; rows * n];
             let time = |f: &mut dyn FnMut()| {
                 let mut best = f64::MAX;
@@ -879,6 +1079,11 @@ mod timing {
                     l.forward_into(x.data(), rows, &mut y, n, Epilogue::None, false);
                 }
             });
+            let ti = time(&mut || {
+                for l in &int8s {
+                    l.forward_into(x.data(), rows, &mut y, n, Epilogue::None, false);
+                }
+            });
             let tg = time(&mut || {
                 for w in &ws {
                     gemm_slices(&mut y, x.data(), w.data(), rows, k, n, false, true, false);
@@ -886,12 +1091,13 @@ mod timing {
             });
             let gf = |us: f64| 2.0 * (rows * k * n) as f64 / us / 1e3;
             eprintln!(
-                "{rows}x{k}x{n} [{}]: packed {tp:.1} us ({:.1} GF/s, {:.1} GB/s)  bf16 {tb:.1} us ({:.1} GF/s, {:.1} GB/s)  generic {tg:.1} us ({:.1} GF/s)",
+                "{rows}x{k}x{n} [{}]: packed {tp:.1} us ({:.1} GF/s, {:.1} GB/s)  bf16 {tb:.1} us ({:.1} GF/s, {:.1} GB/s)  int8 {ti:.1} us ({:.1} GF/s)  generic {tg:.1} us ({:.1} GF/s)",
                 crate::cpu::isa_name(),
                 gf(tp),
                 (k * n * 4) as f64 / tp / 1e3,
                 gf(tb),
                 (k * n * 2) as f64 / tb / 1e3,
+                gf(ti),
                 gf(tg)
             );
         }

@@ -352,6 +352,7 @@ fn evaluate_variant(
         },
         step_mode: spec.step_mode,
         bf16_weights: spec.eval.bf16,
+        int8_weights: false,
     };
     let t0 = Instant::now();
     let r = evaluate(policy, &cell.task, &opts)

@@ -1,0 +1,104 @@
+//! The machine's two roofs, measured: AVX2 FMA throughput (independent FMA chains, no memory
+//! traffic) and the read bandwidth of a buffer far larger than the caches. A policy step at
+//! B = 1 is bounded by streaming its weights (bandwidth), at B = 64 by FMA throughput; the
+//! bench notes quote both. Numbers only, used by ignored timing tests and benches, never
+//! asserted.
+
+use std::time::Instant;
+
+/// GFLOP/s of AVX2 FMAs on `threads` threads (each `secs` seconds of 10 independent 8-lane
+/// FMA chains: enough to cover the FMA latency × issue width); `None` without AVX2 + FMA.
+pub fn avx2_fma_gflops(threads: usize, secs: f64) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    if super::detected() >= super::Isa::Avx2 {
+        let per: Vec<f64> = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..threads.max(1))
+                .map(|_| s.spawn(move || unsafe { fma_loop(secs) }))
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap_or(0.0)).collect()
+        });
+        return Some(per.iter().sum());
+    }
+    let _ = (threads, secs);
+    None
+}
+
+/// One thread's FMA GFLOP/s over about `secs` seconds.
+///
+/// # Safety
+/// AVX2 + FMA are available.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_loop(secs: f64) -> f64 {
+    use std::arch::x86_64::*;
+    const CHAINS: usize = 10;
+    const INNER: usize = 1 << 16;
+    let mut acc = [_mm256_set1_ps(0.0); CHAINS];
+    let (m, a) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+    let t0 = Instant::now();
+    let mut rounds = 0u64;
+    while t0.elapsed().as_secs_f64() < secs {
+        for _ in 0..INNER {
+            for v in acc.iter_mut() {
+                *v = _mm256_fmadd_ps(*v, m, a);
+            }
+        }
+        rounds += 1;
+    }
+    let dt = t0.elapsed().as_secs_f64();
+    // Keep the chains alive.
+    let mut sink = [0.0f32; 8];
+    let mut s = acc[0];
+    for v in &acc[1..] {
+        s = _mm256_add_ps(s, *v);
+    }
+    _mm256_storeu_ps(sink.as_mut_ptr(), s);
+    std::hint::black_box(sink);
+    (rounds as f64 * INNER as f64 * CHAINS as f64 * 16.0) / dt / 1e9
+}
+
+/// GB/s reading `mib` MiB (split over `threads` threads, each summing its contiguous part),
+/// best of `reps` passes.
+pub fn read_gbs(threads: usize, mib: usize, reps: usize) -> f64 {
+    let n = mib << 18; // f32 elements
+    let buf: Vec<f32> = (0..n).map(|i| (i % 7) as f32).collect();
+    let threads = threads.max(1);
+    let mut best = f64::MAX;
+    for _ in 0..reps.max(1) {
+        let t0 = Instant::now();
+        std::thread::scope(|s| {
+            for part in buf.chunks(n.div_ceil(threads)) {
+                s.spawn(move || {
+                    let sum = super::simd::simd(|| {
+                        let mut acc = [0.0f32; 16];
+                        for c in part.chunks_exact(16) {
+                            for i in 0..16 {
+                                acc[i] += c[i];
+                            }
+                        }
+                        acc.iter().sum::<f32>()
+                    });
+                    std::hint::black_box(sum);
+                });
+            }
+        });
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    (n * 4) as f64 / best / 1e9
+}
+
+#[cfg(test)]
+mod timing {
+    /// Prints the roofs: `cargo test --release -p crosta-core machine_roofs -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn machine_roofs() {
+        for t in [1, 2] {
+            eprintln!(
+                "{t} thread(s): AVX2 FMA {:?} GFLOP/s, read {:.1} GB/s (512 MiB)",
+                super::avx2_fma_gflops(t, 1.0),
+                super::read_gbs(t, 512, 5)
+            );
+        }
+    }
+}
