@@ -28,6 +28,9 @@ const GROUP: usize = 4;
 /// streams, while the small config's 128-wide layers lost 2× to fork-join waits (ManiSkill
 /// rollout, sta-small B = 1: 1260 µs per step on 2 threads vs 671 µs sequential).
 const PAR_MIN_WEIGHTS: usize = 1 << 18;
+/// Rows from which a bf16 / int8 panel slice is widened to f32 once per cache block (then the
+/// f32 kernel) rather than in registers by every 6-row block.
+const WIDEN_MIN_ROWS: usize = 24;
 /// Flops above which a product is split over threads (≈ 80 µs of single-core work).
 const PAR_MIN_FLOPS: usize = 1 << 23;
 
@@ -474,6 +477,37 @@ impl PackedLinear {
                         acc,
                     ),
                     Panels::Amx(_) => unreachable!("AMX layers take forward_amx"),
+                    // Many rows: widen the slice once into L1 and run the f32 kernel over
+                    // all of them (in-register widening per 6-row block costs vector ops
+                    // that compete with the FMAs once the product is compute-bound).
+                    Panels::Int8 { .. } | Panels::Bf16(_) if mc >= WIDEN_MIN_ROWS => {
+                        WIDE.with(|buf| {
+                            let mut buf = buf.borrow_mut();
+                            buf.resize(KC * NR, 0.0);
+                            let dst = &mut buf[..kc * NR];
+                            match &self.w {
+                                Panels::Bf16(w) => widen_bf16(&w[off..off + kc * NR], dst),
+                                Panels::Int8 { q, scales } => {
+                                    widen_int8(&q[off..off + kc * NR], &scales[c0..c0 + NR], dst)
+                                }
+                                _ => unreachable!(),
+                            }
+                            panel_gemm(
+                                isa,
+                                xa,
+                                k,
+                                mc,
+                                kc,
+                                buf.as_ptr(),
+                                NR,
+                                NR.min(n - c0),
+                                true,
+                                ya,
+                                ldy,
+                                acc,
+                            )
+                        })
+                    }
                     Panels::Int8 { q, scales } => int8_panel_gemm(
                         isa,
                         xa,
@@ -559,6 +593,32 @@ fn finish_row(out: &mut [f32], v: &[f32], bias: &[f32], act: Epilogue, accumulat
         (Epilogue::Relu, true) => finish::<2, true>(out, v, bias),
     }
 }
+}
+
+thread_local! {
+    /// One reduced-precision panel slice (`KC × NR`) widened to f32.
+    static WIDE: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `dst = src` widened from bf16 (at the active SIMD width).
+fn widen_bf16(src: &[u16], dst: &mut [f32]) {
+    crate::cpu::simd::simd(|| {
+        for (d, &s) in dst.iter_mut().zip(src) {
+            *d = bf16_value(s);
+        }
+    })
+}
+
+/// `dst[p·NR + j] = q[p·NR + j] · scales[j]` (one int8 panel slice dequantized, the values
+/// [`PackedLinear::weight_rows`] gives).
+fn widen_int8(q: &[i8], scales: &[f32], dst: &mut [f32]) {
+    crate::cpu::simd::simd(|| {
+        for (d, q) in dst.chunks_exact_mut(NR).zip(q.chunks_exact(NR)) {
+            for ((d, &q), &s) in d.iter_mut().zip(q).zip(scales) {
+                *d = q as f32 * s;
+            }
+        }
+    })
 }
 
 /// The f32 value of bf16 bits.
@@ -1044,6 +1104,8 @@ mod timing {
     fn step_linear_timings() {
         let mut rng = Rng::new(1);
         for &(rows, k, n, copies) in &[
+            (512, 128, 128, 8),
+            (512, 128, 512, 4),
             (8, 512, 512, 40),
             (8, 512, 2048, 10),
             (16, 512, 1536, 13),
