@@ -10,9 +10,10 @@
 //! same-input projections can be concatenated into one (fewer passes over the input and one
 //! dispatch), and both threads stream disjoint panel ranges.
 
+use crate::cpu::{vector_isa, Isa};
 use crate::ops::activation::gelu_scalar;
 use crate::ops::amx::{self, bf16_round, AmxWeights};
-use crate::ops::packed::{detected_isa, panel_gemm, PackedMatrix, NR};
+use crate::ops::packed::{panel_gemm, PackedMatrix, NR};
 use crate::threads::{in_worker, num_threads};
 use crate::Tensor;
 
@@ -27,6 +28,9 @@ const GROUP: usize = 4;
 /// streams, while the small config's 128-wide layers lost 2× to fork-join waits (ManiSkill
 /// rollout, sta-small B = 1: 1260 µs per step on 2 threads vs 671 µs sequential).
 const PAR_MIN_WEIGHTS: usize = 1 << 18;
+/// Rows from which a bf16 / int8 panel slice is widened to f32 once per cache block (then the
+/// f32 kernel) rather than in registers by every 6-row block.
+const WIDEN_MIN_ROWS: usize = 24;
 /// Flops above which a product is split over threads (≈ 80 µs of single-core work).
 const PAR_MIN_FLOPS: usize = 1 << 23;
 
@@ -41,6 +45,18 @@ pub enum Epilogue {
     Relu,
 }
 
+/// How a step linear holds its weight (biases and activations stay f32 in every format).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum WeightFormat {
+    /// f32 panels.
+    #[default]
+    F32,
+    /// bf16 ([`PackedLinear::to_bf16`]: AMX tiles where available, else widened panels).
+    Bf16,
+    /// int8 with per-output-channel scales ([`PackedLinear::to_int8`]).
+    Int8,
+}
+
 /// A `[out, in]` weight packed for the panel kernels, with its bias.
 #[derive(Clone, Debug)]
 pub struct PackedLinear {
@@ -50,13 +66,40 @@ pub struct PackedLinear {
     bias: Option<Vec<f32>>,
 }
 
-/// The weight: f32 or bf16 panels (same layout: `ceil(out/NR)` panels of `in × NR`), or bf16
-/// AMX B tiles (`ops::amx`).
+/// The weight: f32, bf16 or int8 panels (same layout: `ceil(out/NR)` panels of `in × NR`),
+/// or bf16 AMX B tiles (`ops::amx`).
 #[derive(Clone, Debug)]
 enum Panels {
     F32(PackedMatrix),
     Bf16(Vec<u16>),
+    /// int8 weights `q` with one scale per output column (`w[j, p] = q · scales[j]`; the
+    /// scales padded with zeros to whole panels).
+    Int8 {
+        q: Vec<i8>,
+        scales: Vec<f32>,
+    },
     Amx(AmxWeights),
+}
+
+/// Quantizes `w` `[n, k]` to int8 per output row (symmetric, round to nearest):
+/// `scale_j = max_p |w[j, p]| / 127`, `q = round(w / scale_j)`; each weight then moves by at
+/// most `scale_j / 2 = max_p |w[j, p]| / 254`. Returns `(q, scales)`.
+pub fn quantize_int8_rows(w: &[f32], n: usize, k: usize) -> (Vec<i8>, Vec<f32>) {
+    assert_eq!(w.len(), n * k, "quantize_int8_rows: {} ≠ {n}×{k}", w.len());
+    let mut q = vec![0i8; n * k];
+    let mut scales = vec![0.0f32; n];
+    for j in 0..n {
+        let row = &w[j * k..(j + 1) * k];
+        let amax = row.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let scale = amax / 127.0;
+        scales[j] = scale;
+        if scale > 0.0 && scale.is_finite() {
+            for (d, &v) in q[j * k..(j + 1) * k].iter_mut().zip(row) {
+                *d = (v / scale).round().clamp(-127.0, 127.0) as i8;
+            }
+        }
+    }
+    (q, scales)
 }
 
 impl PackedLinear {
@@ -113,7 +156,16 @@ impl PackedLinear {
         self.to_bf16_amx().unwrap_or_else(|| self.to_bf16_panels())
     }
 
-    /// bf16 weight panels, f32 activations (AVX-512 or portable kernels).
+    /// This layer in `format` (`F32` keeps it as it is).
+    pub fn into_format(self, format: WeightFormat) -> PackedLinear {
+        match format {
+            WeightFormat::F32 => self,
+            WeightFormat::Bf16 => self.to_bf16(),
+            WeightFormat::Int8 => self.to_int8(),
+        }
+    }
+
+    /// bf16 weight panels, f32 activations (AVX-512, AVX2 or portable kernels).
     pub fn to_bf16_panels(&self) -> PackedLinear {
         let w = match &self.w {
             Panels::Bf16(w) => w.clone(),
@@ -130,6 +182,29 @@ impl PackedLinear {
         }
     }
 
+    /// The same layer with int8 weights, one f32 scale per output channel
+    /// ([`quantize_int8_rows`]: each weight moves by at most `max_p |w[j, p]| / 254`); bias
+    /// and activations stay f32, products accumulate in f32 and are scaled per column at the
+    /// store: a quarter of the f32 bytes streamed per step.
+    pub fn to_int8(&self) -> PackedLinear {
+        let (n, k) = (self.out_f, self.in_f);
+        let (q_rows, row_scales) = quantize_int8_rows(&self.weight_rows(), n, k);
+        let units = n.div_ceil(NR);
+        let mut q = vec![0i8; units * k * NR];
+        for j in 0..n {
+            for p in 0..k {
+                q[(j / NR) * k * NR + p * NR + j % NR] = q_rows[j * k + p];
+            }
+        }
+        let mut scales = vec![0.0f32; units * NR];
+        scales[..n].copy_from_slice(&row_scales);
+        PackedLinear {
+            w: Panels::Int8 { q, scales },
+            bias: self.bias.clone(),
+            ..*self
+        }
+    }
+
     /// bf16 weights and activations on AMX tiles; `None` where AMX is unavailable.
     pub fn to_bf16_amx(&self) -> Option<PackedLinear> {
         amx::available().then(|| PackedLinear {
@@ -139,8 +214,9 @@ impl PackedLinear {
         })
     }
 
-    /// The weight as f32 `[out, in]` rows (bf16 values widened).
-    fn weight_rows(&self) -> Vec<f32> {
+    /// The weight as f32 `[out, in]` rows (bf16 values widened, int8 values times their
+    /// scales): the oracle's weights for this layer.
+    pub fn weight_rows(&self) -> Vec<f32> {
         let (n, k) = (self.out_f, self.in_f);
         // Element (j, q) of a panel layout: panel j/NR, row q, column j%NR.
         let unpanel = |at: &dyn Fn(usize) -> f32| {
@@ -155,13 +231,22 @@ impl PackedLinear {
         match &self.w {
             Panels::F32(p) => unpanel(&|i| p.panels()[i]),
             Panels::Bf16(w) => unpanel(&|i| bf16_value(w[i])),
+            Panels::Int8 { q, scales } => unpanel(&|i| {
+                let j = (i / (k * NR)) * NR + i % NR;
+                q[i] as f32 * scales[j]
+            }),
             Panels::Amx(a) => a.unpack(),
         }
     }
 
     /// Whether the weight is held in bf16.
     pub fn is_bf16(&self) -> bool {
-        !matches!(self.w, Panels::F32(_))
+        matches!(self.w, Panels::Bf16(_) | Panels::Amx(_))
+    }
+
+    /// Whether the weight is held in int8 ([`Self::to_int8`]).
+    pub fn is_int8(&self) -> bool {
+        matches!(self.w, Panels::Int8 { .. })
     }
 
     /// Whether the product runs on AMX tiles (activations rounded to bf16 too).
@@ -317,7 +402,7 @@ impl PackedLinear {
         act: Epilogue,
         accumulate: bool,
     ) {
-        let isa = detected_isa();
+        let isa = vector_isa();
         // Panel groups outermost: a group's weights (≤ 256 KiB) are read from memory once and
         // stay in L2 while every row block passes over them (the weights of a policy step do
         // not fit in cache, the activations do).
@@ -346,7 +431,7 @@ impl PackedLinear {
         g1: usize,
         act: Epilogue,
         accumulate: bool,
-        isa: crate::ops::packed::Isa,
+        isa: Isa,
     ) {
         let (n, k) = (self.out_features(), self.in_features());
         let (j0, j1) = (g0 * NR, (g1 * NR).min(n));
@@ -392,6 +477,50 @@ impl PackedLinear {
                         acc,
                     ),
                     Panels::Amx(_) => unreachable!("AMX layers take forward_amx"),
+                    // Many rows: widen the slice once into L1 and run the f32 kernel over
+                    // all of them (in-register widening per 6-row block costs vector ops
+                    // that compete with the FMAs once the product is compute-bound).
+                    Panels::Int8 { .. } | Panels::Bf16(_) if mc >= WIDEN_MIN_ROWS => {
+                        WIDE.with(|buf| {
+                            let mut buf = buf.borrow_mut();
+                            buf.resize(KC * NR, 0.0);
+                            let dst = &mut buf[..kc * NR];
+                            match &self.w {
+                                Panels::Bf16(w) => widen_bf16(&w[off..off + kc * NR], dst),
+                                Panels::Int8 { q, scales } => {
+                                    widen_int8(&q[off..off + kc * NR], &scales[c0..c0 + NR], dst)
+                                }
+                                _ => unreachable!(),
+                            }
+                            panel_gemm(
+                                isa,
+                                xa,
+                                k,
+                                mc,
+                                kc,
+                                buf.as_ptr(),
+                                NR,
+                                NR.min(n - c0),
+                                true,
+                                ya,
+                                ldy,
+                                acc,
+                            )
+                        })
+                    }
+                    Panels::Int8 { q, scales } => int8_panel_gemm(
+                        isa,
+                        xa,
+                        k,
+                        mc,
+                        kc,
+                        q.as_ptr().add(off),
+                        scales.as_ptr().add(c0),
+                        NR.min(n - c0),
+                        ya,
+                        ldy,
+                        acc,
+                    ),
                     Panels::Bf16(w) => bf16_panel_gemm(
                         isa,
                         xa,
@@ -466,6 +595,32 @@ fn finish_row(out: &mut [f32], v: &[f32], bias: &[f32], act: Epilogue, accumulat
 }
 }
 
+thread_local! {
+    /// One reduced-precision panel slice (`KC × NR`) widened to f32.
+    static WIDE: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `dst = src` widened from bf16 (at the active SIMD width).
+fn widen_bf16(src: &[u16], dst: &mut [f32]) {
+    crate::cpu::simd::simd(|| {
+        for (d, &s) in dst.iter_mut().zip(src) {
+            *d = bf16_value(s);
+        }
+    })
+}
+
+/// `dst[p·NR + j] = q[p·NR + j] · scales[j]` (one int8 panel slice dequantized, the values
+/// [`PackedLinear::weight_rows`] gives).
+fn widen_int8(q: &[i8], scales: &[f32], dst: &mut [f32]) {
+    crate::cpu::simd::simd(|| {
+        for (d, q) in dst.chunks_exact_mut(NR).zip(q.chunks_exact(NR)) {
+            for ((d, &q), &s) in d.iter_mut().zip(q).zip(scales) {
+                *d = q as f32 * s;
+            }
+        }
+    })
+}
+
 /// The f32 value of bf16 bits.
 #[inline(always)]
 fn bf16_value(b: u16) -> f32 {
@@ -479,7 +634,7 @@ fn bf16_value(b: u16) -> f32 {
 /// Pointers cover the described ranges.
 #[allow(clippy::too_many_arguments)]
 unsafe fn bf16_panel_gemm(
-    isa: crate::ops::packed::Isa,
+    isa: Isa,
     a: *const f32,
     lda: usize,
     m: usize,
@@ -491,7 +646,25 @@ unsafe fn bf16_panel_gemm(
     acc: bool,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if isa == crate::ops::packed::Isa::Avx512 {
+    if isa.vector() == Isa::Avx2 {
+        crate::cpu::avx2::panel(
+            crate::cpu::avx2::Bf16,
+            a,
+            lda,
+            m,
+            k,
+            b,
+            NR,
+            NR,
+            ncols,
+            c,
+            ldc,
+            acc,
+        );
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if isa.vector() == Isa::Avx512 {
         let blocks = m.div_ceil(12);
         let rb = m.div_ceil(blocks.max(1));
         let mut i = 0;
@@ -519,6 +692,46 @@ unsafe fn bf16_panel_gemm(
             for p in 0..k {
                 s += *a.add(i * lda + p) * bf16_value(*b.add(p * NR + j));
             }
+            let o = c.add(i * ldc + j);
+            *o = if acc { *o + s } else { s };
+        }
+    }
+}
+
+/// `c[..m, ..ncols] (+)= a[..m, ..k] · (q · diag(scales))` for one int8 panel slice `q`
+/// (`k × NR`, row stride NR; `scales` the NR column scales), products in f32. AVX2 + FMA
+/// kernel on AVX2 and AVX-512 machines (`crate::cpu::avx2`), portable loop otherwise.
+///
+/// # Safety
+/// Pointers cover the described ranges.
+#[allow(clippy::too_many_arguments)]
+unsafe fn int8_panel_gemm(
+    isa: Isa,
+    a: *const f32,
+    lda: usize,
+    m: usize,
+    k: usize,
+    q: *const i8,
+    scales: *const f32,
+    ncols: usize,
+    c: *mut f32,
+    ldc: usize,
+    acc: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if isa.vector() >= Isa::Avx2 {
+        let w = crate::cpu::avx2::I8 { scales };
+        crate::cpu::avx2::panel(w, a, lda, m, k, q, NR, NR, ncols, c, ldc, acc);
+        return;
+    }
+    let _ = isa;
+    for i in 0..m {
+        for j in 0..ncols {
+            let mut s = 0.0f32;
+            for p in 0..k {
+                s += *a.add(i * lda + p) * *q.add(p * NR + j) as f32;
+            }
+            let s = s * *scales.add(j);
             let o = c.add(i * ldc + j);
             *o = if acc { *o + s } else { s };
         }
@@ -713,7 +926,7 @@ mod tests {
                 for pnl in 0..n.div_ceil(NR) {
                     unsafe {
                         bf16_panel_gemm(
-                            crate::ops::packed::Isa::Scalar,
+                            Isa::Scalar,
                             x.data().as_ptr(),
                             k,
                             rows,
@@ -727,6 +940,71 @@ mod tests {
                     };
                 }
                 let want = naive(&x, &wr, None, Epilogue::None);
+                for (i, (&g, &e)) in out.iter().zip(&want).enumerate() {
+                    assert!((g as f64 - e).abs() <= tol, "scalar [{i}] {g} vs {e}");
+                }
+            }
+        }
+    }
+
+    /// int8 weights: each weight within max|row|/254 of the original (the stated
+    /// quantization bound), and the layer equals the f64 product of its dequantized weights
+    /// (`weight_rows`, the oracle), on the active path and the portable loop, with bias, GELU,
+    /// residual accumulate and a wider output stride; zero rows quantize to zero.
+    #[test]
+    fn int8_matches_naive_of_dequantized_weights() {
+        let mut rng = Rng::new(23);
+        for &(rows, k, n) in &[(1, 5, 3), (8, 512, 96), (13, 300, 65), (150, 70, 40)] {
+            let x = normal_tensor(&mut rng, &[rows, k], 0.0, 1.0);
+            let mut w = normal_tensor(&mut rng, &[n, k], 0.0, 0.1);
+            w.data_mut()[..k].fill(0.0); // an all-zero output channel
+            let b = normal_tensor(&mut rng, &[n], 0.0, 1.0);
+            let lin = PackedLinear::new(&w, Some(&b)).to_int8();
+            assert!(lin.is_int8() && !lin.is_bf16());
+            let wq = lin.weight_rows();
+            for j in 0..n {
+                let row = &w.data()[j * k..(j + 1) * k];
+                let amax = row.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                for (&a, &r) in row.iter().zip(&wq[j * k..(j + 1) * k]) {
+                    assert!((a - r).abs() <= amax / 254.0 * 1.0001, "row {j}: {a} → {r}");
+                }
+            }
+            assert!(wq[..k].iter().all(|&v| v == 0.0));
+            let wq = Tensor::from_vec(wq, &[n, k]);
+            let want = naive(&x, &wq, Some(&b), Epilogue::Gelu);
+            let tol = 1e-4 * (k as f64).sqrt().max(1.0);
+            let ldy = n + 2;
+            let old: Vec<f32> = (0..rows * ldy).map(|i| (i % 5) as f32 * 0.5).collect();
+            let mut y = old.clone();
+            lin.forward_into(x.data(), rows, &mut y, ldy, Epilogue::Gelu, true);
+            for i in 0..rows {
+                for j in 0..ldy {
+                    let (g, o) = (y[i * ldy + j] as f64, old[i * ldy + j] as f64);
+                    let e = if j < n { want[i * n + j] + o } else { o };
+                    assert!((g - e).abs() <= tol, "{rows}x{k}x{n} ({i},{j}) {g} vs {e}");
+                }
+            }
+            // Portable fallback on the same panels.
+            if let Panels::Int8 { q, scales } = &lin.w {
+                let mut out = vec![0.0f32; rows * n];
+                for pnl in 0..n.div_ceil(NR) {
+                    unsafe {
+                        int8_panel_gemm(
+                            Isa::Scalar,
+                            x.data().as_ptr(),
+                            k,
+                            rows,
+                            k,
+                            q.as_ptr().add(pnl * k * NR),
+                            scales.as_ptr().add(pnl * NR),
+                            NR.min(n - pnl * NR),
+                            out.as_mut_ptr().add(pnl * NR),
+                            n,
+                            false,
+                        )
+                    };
+                }
+                let want = naive(&x, &wq, None, Epilogue::None);
                 for (i, (&g, &e)) in out.iter().zip(&want).enumerate() {
                     assert!((g as f64 - e).abs() <= tol, "scalar [{i}] {g} vs {e}");
                 }
@@ -826,6 +1104,8 @@ mod timing {
     fn step_linear_timings() {
         let mut rng = Rng::new(1);
         for &(rows, k, n, copies) in &[
+            (512, 128, 128, 8),
+            (512, 128, 512, 4),
             (8, 512, 512, 40),
             (8, 512, 2048, 10),
             (16, 512, 1536, 13),
@@ -839,6 +1119,8 @@ mod timing {
                 .map(|_| normal_tensor(&mut rng, &[n, k], 0.0, 0.1))
                 .collect();
             let lins: Vec<PackedLinear> = ws.iter().map(|w| PackedLinear::new(w, None)).collect();
+            let bf16s: Vec<PackedLinear> = lins.iter().map(|l| l.to_bf16_panels()).collect();
+            let int8s: Vec<PackedLinear> = lins.iter().map(|l| l.to_int8()).collect();
             let mut y = vec![0.0f32; rows * n];
             let time = |f: &mut dyn FnMut()| {
                 let mut best = f64::MAX;
@@ -854,6 +1136,16 @@ mod timing {
                     l.forward_into(x.data(), rows, &mut y, n, Epilogue::None, false);
                 }
             });
+            let tb = time(&mut || {
+                for l in &bf16s {
+                    l.forward_into(x.data(), rows, &mut y, n, Epilogue::None, false);
+                }
+            });
+            let ti = time(&mut || {
+                for l in &int8s {
+                    l.forward_into(x.data(), rows, &mut y, n, Epilogue::None, false);
+                }
+            });
             let tg = time(&mut || {
                 for w in &ws {
                     gemm_slices(&mut y, x.data(), w.data(), rows, k, n, false, true, false);
@@ -861,9 +1153,13 @@ mod timing {
             });
             let gf = |us: f64| 2.0 * (rows * k * n) as f64 / us / 1e3;
             eprintln!(
-                "{rows}x{k}x{n}: packed {tp:.1} us ({:.1} GF/s, {:.1} GB/s)  generic {tg:.1} us ({:.1} GF/s)",
+                "{rows}x{k}x{n} [{}]: packed {tp:.1} us ({:.1} GF/s, {:.1} GB/s)  bf16 {tb:.1} us ({:.1} GF/s, {:.1} GB/s)  int8 {ti:.1} us ({:.1} GF/s)  generic {tg:.1} us ({:.1} GF/s)",
+                crate::cpu::isa_name(),
                 gf(tp),
                 (k * n * 4) as f64 / tp / 1e3,
+                gf(tb),
+                (k * n * 2) as f64 / tb / 1e3,
+                gf(ti),
                 gf(tg)
             );
         }
