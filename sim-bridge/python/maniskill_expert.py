@@ -138,17 +138,18 @@ def _topdown(center, closing):
 class _Arm:
     """IK-driven Cartesian stepping of the Panda arm through pd_joint_delta_pos."""
 
-    def __init__(self, env):
+    def __init__(self, env, agent=None):
+        """`agent`: which Panda of a multi-agent env (default: the env's single agent)."""
         u = env.unwrapped
         self.u = u
-        self.agent = u.agent
-        art = u.agent.robot._objs[0]
+        self.agent = agent if agent is not None else u.agent
+        art = self.agent.robot._objs[0]
         self.pm = art.create_pinocchio_model()
         names = [l.name for l in art.get_links()]
         self.tcp_index = next(i for i, n in enumerate(names) if n.endswith("panda_hand_tcp"))
         self.dof = len(art.get_qpos())
         self.mask = [1] * 7 + [0] * (self.dof - 7)
-        arm = u.agent.controller.controllers["arm"].config
+        arm = self.agent.controller.controllers["arm"].config
         # Normalized action a in [-1, 1] maps to a joint delta in [lower, upper].
         self.lo, self.hi = float(np.min(arm.lower)), float(np.max(arm.upper))
 
