@@ -1,5 +1,6 @@
 //! Expert demonstrations on ManiSkill tasks: the Python privileged experts
-//! (`python/maniskill_expert.py`, a closed-loop IK expert — see its docstring for why), the
+//! (`python/maniskill_expert.py`, closed-loop IK experts — see its docstring for why — and one
+//! file per further task, e.g. `python/maniskill_expert_two_robot.py`), the
 //! paper's perturbation scheme planned on the Rust side, and collection into our dataset format
 //! through the same writer / resume logic as the embedded tasks.
 //!
@@ -32,28 +33,34 @@ use pyo3::prelude::*;
 use std::path::Path;
 
 /// Tasks with a privileged expert.
-pub const EXPERT_TASKS: [&str; 2] = ["StackCube-v1", "PegInsertionSide-v1"];
+pub const EXPERT_TASKS: [&str; 3] = [
+    "StackCube-v1",
+    "PegInsertionSide-v1",
+    "TwoRobotStackCube-v1",
+];
 
 /// Expert id stored in every episode's metadata.
 pub fn expert_id(env_id: &str) -> Result<&'static str> {
     match env_id {
         "StackCube-v1" => Ok("maniskill-ik-stackcube-v1"),
         "PegInsertionSide-v1" => Ok("maniskill-ik-peginsertionside-v1"),
+        "TwoRobotStackCube-v1" => Ok("maniskill-ik-tworobotstackcube-v1"),
         other => Err(SimError::InvalidOption(format!(
-            "no expert for ManiSkill task `{other}` (experts exist for {}); TwoRobotStackCube-v1 \
-             would need two coordinated arms (one hands over or both stack), \
-             UnitreeG1TransportBox-v1 a whole-body controller for the humanoid",
+            "no expert for ManiSkill task `{other}` (experts exist for {}); \
+             UnitreeG1TransportBox-v1 would need a two-hand controller for the humanoid",
             EXPERT_TASKS.join(", ")
         ))),
     }
 }
 
 /// Step limit used for collection when none is given: the registered limits (StackCube 50,
-/// PegInsertionSide 100) leave no room for a failure and its recovery (the expert needs about
-/// 60–70 steps for a clean StackCube episode, 50–90 for PegInsertionSide).
+/// PegInsertionSide 100, TwoRobotStackCube 100) leave no room for a failure and its recovery
+/// (the expert needs about 60–70 steps for a clean StackCube episode, 50–90 for
+/// PegInsertionSide, 105–130 for TwoRobotStackCube, whose arms take turns).
 pub fn default_collect_steps(env_id: &str) -> usize {
     match env_id {
         "StackCube-v1" => 200,
+        "TwoRobotStackCube-v1" => 300,
         _ => 250,
     }
 }

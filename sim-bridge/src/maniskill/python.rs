@@ -13,6 +13,15 @@ const BRIDGE_SRC: &str = include_str!("../../python/maniskill_bridge.py");
 /// Source of the Python experts (loaded on first use, after the bridge activated the venv).
 const EXPERT_SRC: &str = include_str!("../../python/maniskill_expert.py");
 
+/// Experts kept in files of their own, as (module name, file name, source): loaded after
+/// `EXPERT_SRC` (module `crosta_maniskill_expert`, which they import), each adds its task to
+/// that module's `EXPERTS` table.
+const TASK_EXPERTS: [(&std::ffi::CStr, &std::ffi::CStr, &str); 1] = [(
+    c"crosta_maniskill_expert_two_robot",
+    c"maniskill_expert_two_robot.py",
+    include_str!("../../python/maniskill_expert_two_robot.py"),
+)];
+
 /// The expert module, or why loading it failed.
 static EXPERT: PyOnceLock<Result<Py<PyModule>, String>> = PyOnceLock::new();
 
@@ -100,15 +109,23 @@ pub fn expert_module<'py>(
 ) -> Result<Bound<'py, PyModule>, SimError> {
     bridge(py, venv)?;
     let module = EXPERT.get_or_init(py, || {
-        let code = std::ffi::CString::new(EXPERT_SRC).map_err(|e| e.to_string())?;
-        PyModule::from_code(
-            py,
-            &code,
+        // `from_code` registers each module in `sys.modules`, so later ones can import it.
+        let load = |src: &str, file: &std::ffi::CStr, name: &std::ffi::CStr| {
+            let code = std::ffi::CString::new(src).map_err(|e| e.to_string())?;
+            PyModule::from_code(py, &code, file, name).map_err(|e| {
+                let context = format!("loading the expert module {}", file.to_string_lossy());
+                py_error(py, &context, &e).to_string()
+            })
+        };
+        let main = load(
+            EXPERT_SRC,
             c"maniskill_expert.py",
             c"crosta_maniskill_expert",
-        )
-        .map(|m| m.unbind())
-        .map_err(|e| py_error(py, "loading the expert module", &e).to_string())
+        )?;
+        for (name, file, src) in TASK_EXPERTS {
+            load(src, file, name)?;
+        }
+        Ok(main.unbind())
     });
     match module {
         Ok(m) => Ok(m.bind(py).clone()),

@@ -253,11 +253,8 @@ fn maniskill_python_error_in_recovery_mode_ends_the_episode_and_continues() {
 #[test]
 fn maniskill_expert_collection_training_and_evaluation() {
     use crate::collect_dataset::CollectOptions;
-    use crate::eval::{evaluate, EvalOptions};
     use crate::perturb::PerturbConfig;
     use crosta_models::data::Dataset;
-    use crosta_models::train::{TrainConfig, Trainer};
-    use crosta_models::{build_policy, Arch, ModelConfig};
     let Some(venv) = venv_or_skip("maniskill_expert_collection_training_and_evaluation") else {
         return;
     };
@@ -327,6 +324,15 @@ fn maniskill_expert_collection_training_and_evaluation() {
     let stats2 = collect_to_dataset_for_test(&data, &again);
     assert_eq!(stats2.episodes, 2);
 
+    train_and_evaluate_briefly(&ds, "maniskill:StackCube-v1", tmp.path());
+}
+
+/// 5 training steps of a small STA policy on `ds`, then a 2-episode evaluation on `task`
+/// (10 steps each), checking the losses are finite and the episodes run to their end.
+fn train_and_evaluate_briefly(ds: &crosta_models::data::Dataset, task: &str, tmp: &Path) {
+    use crate::eval::{evaluate, EvalOptions};
+    use crosta_models::train::{TrainConfig, Trainer};
+    use crosta_models::{build_policy, Arch, ModelConfig};
     let cfg = TrainConfig {
         steps: 5,
         batch: 2,
@@ -340,8 +346,8 @@ fn maniskill_expert_collection_training_and_evaluation() {
     };
     let mcfg = ModelConfig::preset("small", Arch::Sta).unwrap();
     let policy = build_policy(&mcfg, ds.spec(), 0).unwrap();
-    let run = tmp.path().join("run");
-    let mut trainer = Trainer::new(policy, &ds, cfg, &run).unwrap();
+    let run = tmp.join("run");
+    let mut trainer = Trainer::new(policy, ds, cfg, &run).unwrap();
     let summary = trainer.run(None).unwrap();
     assert_eq!(summary.steps, 5);
     assert!(summary.final_loss.is_finite());
@@ -352,9 +358,9 @@ fn maniskill_expert_collection_training_and_evaluation() {
         max_steps: Some(10),
         ..EvalOptions::default()
     };
-    let report = evaluate(trainer.policy(), "maniskill:StackCube-v1", &eval).unwrap();
+    let report = evaluate(trainer.policy(), task, &eval).unwrap();
     assert_eq!(report.episodes, 2);
-    assert_eq!(report.env_id, "maniskill:StackCube-v1");
+    assert_eq!(report.env_id, task);
     // Full-length episodes: a Python error (e.g. a seed ManiSkill rejects) would end one early
     // (the counter of survived errors is process-wide, so other tests may move it).
     assert!(
@@ -362,6 +368,53 @@ fn maniskill_expert_collection_training_and_evaluation() {
         "{:?}",
         report.per_episode
     );
+}
+
+#[test]
+fn maniskill_two_robot_stack_cube_expert_collection_training_and_evaluation() {
+    use crate::collect_dataset::{collect_to_dataset, CollectOptions};
+    use crate::perturb::PerturbConfig;
+    use crosta_models::data::Dataset;
+    if venv_or_skip("maniskill_two_robot_stack_cube_expert_collection_training_and_evaluation")
+        .is_none()
+    {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let opts = CollectOptions {
+        episodes: 2,
+        seed: 0,
+        perturb: PerturbConfig {
+            prob: 1.0,
+            len_range: (15, 25),
+            ..PerturbConfig::default()
+        },
+        ..CollectOptions::default()
+    };
+    let task = "maniskill:TwoRobotStackCube-v1";
+    let stats = collect_to_dataset(task, &opts, &data, &mut |_, _| {}).unwrap();
+    assert_eq!(stats.episodes, 2);
+    assert!(stats.perturbed_step_fraction > 0.0);
+    // The expert solves nearly every seed (0.97 over 60); both of two failing is a regression.
+    assert!(stats.expert_success_rate >= 0.5, "{stats:?}");
+    let ds = Dataset::open(&data).unwrap();
+    assert_eq!(ds.spec().task, task);
+    assert_eq!(ds.spec().max_episode_steps, 300);
+    assert_eq!((ds.spec().proprio_dim, ds.spec().action_dim), (18, 16));
+    for i in 0..ds.len() {
+        let e = ds.episode(i).unwrap();
+        assert_eq!(e.meta.expert_id, "maniskill-ik-tworobotstackcube-v1");
+        for (t, &c) in e.clean.iter().enumerate() {
+            let inside = e
+                .meta
+                .perturbations
+                .iter()
+                .any(|&(s, n)| t >= s && t < s + n);
+            assert_eq!(c == 0, inside, "episode {i} step {t}");
+        }
+    }
+    train_and_evaluate_briefly(&ds, task, tmp.path());
 }
 
 /// `collect_to_dataset` through the registry route (the `maniskill:` prefix).
