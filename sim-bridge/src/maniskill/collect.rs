@@ -33,10 +33,11 @@ use pyo3::prelude::*;
 use std::path::Path;
 
 /// Tasks with a privileged expert.
-pub const EXPERT_TASKS: [&str; 3] = [
+pub const EXPERT_TASKS: [&str; 4] = [
     "StackCube-v1",
     "PegInsertionSide-v1",
     "TwoRobotStackCube-v1",
+    "UnitreeG1TransportBox-v1",
 ];
 
 /// Expert id stored in every episode's metadata.
@@ -45,9 +46,9 @@ pub fn expert_id(env_id: &str) -> Result<&'static str> {
         "StackCube-v1" => Ok("maniskill-ik-stackcube-v1"),
         "PegInsertionSide-v1" => Ok("maniskill-ik-peginsertionside-v1"),
         "TwoRobotStackCube-v1" => Ok("maniskill-ik-tworobotstackcube-v1"),
+        "UnitreeG1TransportBox-v1" => Ok("maniskill-ik-unitreeg1transportbox-v1"),
         other => Err(SimError::InvalidOption(format!(
-            "no expert for ManiSkill task `{other}` (experts exist for {}); \
-             UnitreeG1TransportBox-v1 would need a two-hand controller for the humanoid",
+            "no expert for ManiSkill task `{other}` (experts exist for {})",
             EXPERT_TASKS.join(", ")
         ))),
     }
@@ -56,7 +57,8 @@ pub fn expert_id(env_id: &str) -> Result<&'static str> {
 /// Step limit used for collection when none is given: the registered limits (StackCube 50,
 /// PegInsertionSide 100, TwoRobotStackCube 100) leave no room for a failure and its recovery
 /// (the expert needs about 60–70 steps for a clean StackCube episode, 50–90 for
-/// PegInsertionSide, 105–130 for TwoRobotStackCube, whose arms take turns).
+/// PegInsertionSide, 105–130 for TwoRobotStackCube, whose arms take turns, 90–130 for
+/// UnitreeG1TransportBox).
 pub fn default_collect_steps(env_id: &str) -> usize {
     match env_id {
         "StackCube-v1" => 200,

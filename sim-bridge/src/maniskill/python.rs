@@ -16,11 +16,18 @@ const EXPERT_SRC: &str = include_str!("../../python/maniskill_expert.py");
 /// Experts kept in files of their own, as (module name, file name, source): loaded after
 /// `EXPERT_SRC` (module `crosta_maniskill_expert`, which they import), each adds its task to
 /// that module's `EXPERTS` table.
-const TASK_EXPERTS: [(&std::ffi::CStr, &std::ffi::CStr, &str); 1] = [(
-    c"crosta_maniskill_expert_two_robot",
-    c"maniskill_expert_two_robot.py",
-    include_str!("../../python/maniskill_expert_two_robot.py"),
-)];
+const TASK_EXPERTS: [(&std::ffi::CStr, &std::ffi::CStr, &str); 2] = [
+    (
+        c"crosta_maniskill_expert_two_robot",
+        c"maniskill_expert_two_robot.py",
+        include_str!("../../python/maniskill_expert_two_robot.py"),
+    ),
+    (
+        c"crosta_maniskill_expert_g1",
+        c"maniskill_expert_g1.py",
+        include_str!("../../python/maniskill_expert_g1.py"),
+    ),
+];
 
 /// The expert module, or why loading it failed.
 static EXPERT: PyOnceLock<Result<Py<PyModule>, String>> = PyOnceLock::new();

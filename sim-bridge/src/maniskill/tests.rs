@@ -370,14 +370,19 @@ fn train_and_evaluate_briefly(ds: &crosta_models::data::Dataset, task: &str, tmp
     );
 }
 
-#[test]
-fn maniskill_two_robot_stack_cube_expert_collection_training_and_evaluation() {
+/// A 2-episode perturbed collection on `task` (`maniskill:<id>`) with its expert, its dataset
+/// stats and layout, then `train_and_evaluate_briefly`.
+fn expert_collection_training_and_evaluation(
+    test: &str,
+    task: &str,
+    expert: &str,
+    steps: usize,
+    dims: (usize, usize),
+) {
     use crate::collect_dataset::{collect_to_dataset, CollectOptions};
     use crate::perturb::PerturbConfig;
     use crosta_models::data::Dataset;
-    if venv_or_skip("maniskill_two_robot_stack_cube_expert_collection_training_and_evaluation")
-        .is_none()
-    {
+    if venv_or_skip(test).is_none() {
         return;
     }
     let tmp = tempfile::tempdir().unwrap();
@@ -392,29 +397,46 @@ fn maniskill_two_robot_stack_cube_expert_collection_training_and_evaluation() {
         },
         ..CollectOptions::default()
     };
-    let task = "maniskill:TwoRobotStackCube-v1";
     let stats = collect_to_dataset(task, &opts, &data, &mut |_, _| {}).unwrap();
     assert_eq!(stats.episodes, 2);
     assert!(stats.perturbed_step_fraction > 0.0);
-    // The expert solves nearly every seed (0.97 over 60); both of two failing is a regression.
+    // The experts solve most seeds (README table); both of two failing is a regression.
     assert!(stats.expert_success_rate >= 0.5, "{stats:?}");
     let ds = Dataset::open(&data).unwrap();
     assert_eq!(ds.spec().task, task);
-    assert_eq!(ds.spec().max_episode_steps, 300);
-    assert_eq!((ds.spec().proprio_dim, ds.spec().action_dim), (18, 16));
+    assert_eq!(ds.spec().max_episode_steps, steps);
+    assert_eq!((ds.spec().proprio_dim, ds.spec().action_dim), dims);
     for i in 0..ds.len() {
         let e = ds.episode(i).unwrap();
-        assert_eq!(e.meta.expert_id, "maniskill-ik-tworobotstackcube-v1");
+        assert_eq!(e.meta.expert_id, expert);
         for (t, &c) in e.clean.iter().enumerate() {
-            let inside = e
-                .meta
-                .perturbations
-                .iter()
-                .any(|&(s, n)| t >= s && t < s + n);
+            let inside = e.meta.perturbations.iter().any(|&(s, n)| t >= s && t < s + n);
             assert_eq!(c == 0, inside, "episode {i} step {t}");
         }
     }
     train_and_evaluate_briefly(&ds, task, tmp.path());
+}
+
+#[test]
+fn maniskill_two_robot_stack_cube_expert_collection_training_and_evaluation() {
+    expert_collection_training_and_evaluation(
+        "maniskill_two_robot_stack_cube_expert_collection_training_and_evaluation",
+        "maniskill:TwoRobotStackCube-v1",
+        "maniskill-ik-tworobotstackcube-v1",
+        300,
+        (18, 16),
+    );
+}
+
+#[test]
+fn maniskill_unitree_g1_transport_box_expert_collection_training_and_evaluation() {
+    expert_collection_training_and_evaluation(
+        "maniskill_unitree_g1_transport_box_expert_collection_training_and_evaluation",
+        "maniskill:UnitreeG1TransportBox-v1",
+        "maniskill-ik-unitreeg1transportbox-v1",
+        250,
+        (25, 25),
+    );
 }
 
 /// `collect_to_dataset` through the registry route (the `maniskill:` prefix).
