@@ -410,7 +410,11 @@ fn expert_collection_training_and_evaluation(
         let e = ds.episode(i).unwrap();
         assert_eq!(e.meta.expert_id, expert);
         for (t, &c) in e.clean.iter().enumerate() {
-            let inside = e.meta.perturbations.iter().any(|&(s, n)| t >= s && t < s + n);
+            let inside = e
+                .meta
+                .perturbations
+                .iter()
+                .any(|&(s, n)| t >= s && t < s + n);
             assert_eq!(c == 0, inside, "episode {i} step {t}");
         }
     }
