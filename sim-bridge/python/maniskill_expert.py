@@ -1,5 +1,8 @@
 """crosta's privileged experts for ManiSkill 3 tasks (StackCube-v1, PegInsertionSide-v1).
 
+The other paper tasks have theirs in files of their own (maniskill_expert_two_robot.py,
+maniskill_expert_g1.py), loaded after this module and adding themselves to `EXPERTS`.
+
 Embedded into crosta-sim next to maniskill_bridge.py (include_str!) and driven from Rust one
 step at a time: `Expert.act(offset)` returns an 8-dim `pd_joint_delta_pos` action computed from
 the object poses *as seen* — the true poses, with the perturbation `offset` applied when Rust's

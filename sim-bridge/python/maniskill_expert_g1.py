@@ -42,6 +42,12 @@ targets, about to squeeze; `near_goal` — carrying, torso within 0.3 rad of the
 Goal windows rarely make it fail: an offset place point (5–12 cm) still lies inside the goal
 table's success region, so the recoveries come from the grasp (object windows).
 
+Measured (`crosta collect --env maniskill:UnitreeG1TransportBox-v1 --episodes 60 --seed 0`, the
+defaults: perturb-prob 0.8, windows of 15–25 steps, 250-step limit): success 0.567, recovery
+episodes 0.317 — below the issue's floors (0.7 / 0.4). Without perturbations 17 of 20 seeds
+succeed (90–130 steps); the losses come from object windows: a squeeze at the offset box pose
+pushes or turns the box (up to 50 degrees) to where the spread arms no longer reach it.
+
 What fails when it fails: a box lying far (y beyond about -0.40) or pushed away by a perturbed
 squeeze leaves the spread arms' reach, so the squeeze never closes and the expert retries until
 the step limit; a box dropped onto the floor cannot be reached (the legs are fixed).

@@ -40,6 +40,10 @@ within 12 cm (xy) of B, the left arm allowed to stack (only the stacking: the ri
 edge of its reach, mostly cannot get to an offset goal region, so its windows passed without a
 mistake).
 
+Measured (`crosta collect --env maniskill:TwoRobotStackCube-v1 --episodes 60 --seed 0`, the
+defaults: perturb-prob 0.8, windows of 15–25 steps, 300-step limit): success 0.967, recovery
+episodes 0.617, perturbed steps 0.113, mean length 151; clean episodes take 105–130 steps.
+
 What fails when it fails: a cube knocked over onto an edge by a perturbed grasp cannot be
 grasped top-down and stays there; a perturbed right hand that pushes B beyond y ≈ -0.13 leaves
 it out of reach; an episode that needs several recoveries can run out of steps.
