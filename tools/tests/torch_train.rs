@@ -25,12 +25,15 @@ const BIN: &str = env!("CARGO_BIN_EXE_crosta");
 /// Steps of every run: "a few dozen".
 const STEPS: usize = 30;
 /// One vs two processes: the same math, only float summation order differs (the loss and the
-/// gradients are summed in two partial sums, then by gloo's all-reduce). Measured: ≤ 1e-6
-/// relative over 30 steps; Adam can amplify rounding in near-zero gradients, hence the margin.
-const PROC_TOL: f64 = 1e-4;
-/// torch vs crosta: two different kernels (matmul blocking, softmax, f64 vs f32 reductions)
-/// on the same draws; measured ≤ 1e-4 relative over 30 steps.
-const CROSTA_TOL: f64 = 2e-3;
+/// gradients are summed in two partial sums, then by gloo's all-reduce). Measured 6.2e-7
+/// relative at most over the 30 steps; Adam can amplify rounding in near-zero gradients and
+/// other CPUs take other kernels, hence the 16× margin.
+const PROC_TOL: f64 = 1e-5;
+/// torch vs crosta from the same initial weights: the same draws through two sets of kernels
+/// (matmul blocking, softmax, reductions), so rounding only. Measured 2.7e-7 relative at most
+/// over the 30 steps; any real difference (a window, a mask, the lr schedule, a
+/// normalization) moves the loss by far more than this.
+const CROSTA_TOL: f64 = 1e-4;
 /// crosta `load_policy` vs the twin on the same checkpoint, raw action units.
 const ACTION_TOL: f32 = 1e-5;
 
@@ -59,7 +62,9 @@ fn script(name: &str) -> PathBuf {
 }
 
 fn run(cmd: &mut Command, what: &str) -> Output {
-    let o = cmd.output().unwrap_or_else(|e| panic!("{what}: spawn: {e}"));
+    let o = cmd
+        .output()
+        .unwrap_or_else(|e| panic!("{what}: spawn: {e}"));
     assert!(
         o.status.success(),
         "{what} failed ({}):\n{}\n{}",
@@ -106,7 +111,12 @@ fn losses(path: &Path) -> Vec<f64> {
         .map(|l| serde_json::from_str(l).expect("metrics line is JSON"))
         .collect();
     let steps: Vec<u64> = recs.iter().map(|r| r["step"].as_u64().unwrap()).collect();
-    assert_eq!(steps, (1..=STEPS as u64).collect::<Vec<_>>(), "{}: steps", path.display());
+    assert_eq!(
+        steps,
+        (1..=STEPS as u64).collect::<Vec<_>>(),
+        "{}: steps",
+        path.display()
+    );
     recs.iter().map(|r| r["loss"].as_f64().unwrap()).collect()
 }
 
@@ -116,10 +126,17 @@ fn same_curve(what: &str, a: &[f64], b: &[f64], tol: f64) -> f64 {
     let mut worst = 0.0f64;
     for (i, (x, y)) in a.iter().zip(b).enumerate() {
         let rel = (x - y).abs() / x.abs().max(1e-6);
-        assert!(rel <= tol, "{what}: step {} loss {x} vs {y} (relative {rel:.2e} > {tol:.0e})", i + 1);
+        assert!(
+            rel <= tol,
+            "{what}: step {} loss {x} vs {y} (relative {rel:.2e} > {tol:.0e})",
+            i + 1
+        );
         worst = worst.max(rel);
     }
-    eprintln!("{what}: max relative loss difference {worst:.2e} over {} steps", a.len());
+    eprintln!(
+        "{what}: max relative loss difference {worst:.2e} over {} steps",
+        a.len()
+    );
     worst
 }
 
@@ -147,7 +164,10 @@ fn dataset_batch(ds: &Dataset, t: usize) -> SeqBatch {
 /// Actions of `ckpt` on `sb` from crosta (`load_policy`) and from the twin (`torch_twin.py run`).
 fn actions_both(py: &Path, ckpt: &Path, sb: &SeqBatch, dir: &Path) -> (Tensor, Tensor) {
     let policy = load_policy(ckpt).expect("crosta loads the torch-trained checkpoint");
-    assert!(policy.normalizer().is_some(), "checkpoint carries the normalizer");
+    assert!(
+        policy.normalizer().is_some(),
+        "checkpoint carries the normalizer"
+    );
     let g = Graph::inference();
     let y = policy.forward_sequence(&g, sb).expect("forward_sequence");
     let rust = (*g.value(y)).clone();
@@ -188,7 +208,16 @@ fn torchrun_ddp_trains_the_twin_into_crosta_checkpoints() {
     let data = dir.join("data");
     run(
         Command::new(BIN)
-            .args(["collect", "--env", "planar-peg", "--episodes", "8", "--threads", "1", "--out"])
+            .args([
+                "collect",
+                "--env",
+                "planar-peg",
+                "--episodes",
+                "8",
+                "--threads",
+                "1",
+                "--out",
+            ])
             .arg(&data),
         "crosta collect",
     );
@@ -202,15 +231,41 @@ fn torchrun_ddp_trains_the_twin_into_crosta_checkpoints() {
 
     // Two processes, straight through; one process, stopped at step 12 and resumed.
     let (ddp, single) = (path("ddp.safetensors"), path("single.safetensors"));
-    torch_train(&py, &torchrun, 2, &with(&["--out", &ddp]), "torchrun 2 processes");
-    torch_train(&py, &torchrun, 1, &with(&["--out", &single, "--stop-at", "12"]), "1 process, first 12 steps");
-    torch_train(&py, &torchrun, 1, &with(&["--out", &single, "--resume"]), "1 process, resumed");
+    torch_train(
+        &py,
+        &torchrun,
+        2,
+        &with(&["--out", &ddp]),
+        "torchrun 2 processes",
+    );
+    torch_train(
+        &py,
+        &torchrun,
+        1,
+        &with(&["--out", &single, "--stop-at", "12"]),
+        "1 process, first 12 steps",
+    );
+    torch_train(
+        &py,
+        &torchrun,
+        1,
+        &with(&["--out", &single, "--resume"]),
+        "1 process, resumed",
+    );
     let l2 = losses(&dir.join("ddp.metrics.jsonl"));
     let l1 = losses(&dir.join("single.metrics.jsonl"));
-    same_curve("1 process (resumed at 12) vs torchrun 2 processes", &l1, &l2, PROC_TOL);
+    same_curve(
+        "1 process (resumed at 12) vs torchrun 2 processes",
+        &l1,
+        &l2,
+        PROC_TOL,
+    );
     let (first, last) = (mean(&l2[..5]), mean(&l2[STEPS - 5..]));
     eprintln!("loss: first 5 steps {first:.4}, last 5 steps {last:.4}");
-    assert!(last < 0.8 * first, "loss did not fall: first 5 steps {first}, last 5 {last}");
+    assert!(
+        last < 0.8 * first,
+        "loss did not fall: first 5 steps {first}, last 5 {last}"
+    );
 
     // From crosta's initial weights: the loss curve of crosta train.
     let ds = Dataset::open(&data).unwrap();
@@ -219,25 +274,56 @@ fn torchrun_ddp_trains_the_twin_into_crosta_checkpoints() {
     save_policy(&init, &*p, &BTreeMap::new()).unwrap();
     let from_init = path("from_init.safetensors");
     let init_s = init.display().to_string();
-    torch_train(&py, &torchrun, 2, &with(&["--out", &from_init, "--init", &init_s]), "torchrun --init");
+    torch_train(
+        &py,
+        &torchrun,
+        2,
+        &with(&["--out", &from_init, "--init", &init_s]),
+        "torchrun --init",
+    );
     let run_dir = dir.join("crosta_run");
     let mut c = Command::new(BIN);
-    c.arg("train").args(&flags).args(["--threads", "1", "--quiet", "--out"]).arg(&run_dir);
+    c.arg("train")
+        .args(&flags)
+        .args(["--threads", "1", "--quiet", "--out"])
+        .arg(&run_dir);
     run(&mut c, "crosta train");
     let lc = losses(&run_dir.join("metrics.jsonl"));
     let lt = losses(&dir.join("from_init.metrics.jsonl"));
-    same_curve("torch_train --init (2 processes) vs crosta train", &lt, &lc, CROSTA_TOL);
+    same_curve(
+        "torch_train --init (2 processes) vs crosta train",
+        &lt,
+        &lc,
+        CROSTA_TOL,
+    );
 
     // The checkpoint in crosta: eval runs it; its actions equal the twin's.
     let o = run(
         Command::new(BIN)
-            .args(["eval", "--env", "planar-peg", "--episodes", "2", "--num-envs", "2", "--max-steps", "40", "--ckpt"])
+            .args([
+                "eval",
+                "--env",
+                "planar-peg",
+                "--seeds",
+                "0",
+                "--episodes",
+                "2",
+                "--num-envs",
+                "2",
+            ])
+            .args(["--max-steps", "40", "--ckpt"])
             .arg(&ddp),
         "crosta eval of the torch-trained checkpoint",
     );
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains("success"), "crosta eval output: {text}");
-    let t = ds.episode(0).unwrap().clean.len().min(ds.episode(1).unwrap().clean.len()).min(24);
+    let t = ds
+        .episode(0)
+        .unwrap()
+        .clean
+        .len()
+        .min(ds.episode(1).unwrap().clean.len())
+        .min(24);
     let sb = dataset_batch(&ds, t);
     let (rust, twin) = actions_both(&py, Path::new(&ddp), &sb, dir);
     assert_eq!(rust.shape(), twin.shape());
@@ -245,12 +331,20 @@ fn torchrun_ddp_trains_the_twin_into_crosta_checkpoints() {
     let scale = rust.data().iter().fold(0.0f32, |m, x| m.max(x.abs()));
     eprintln!("crosta vs twin actions of the torch-trained checkpoint: max |diff| {d:.2e} (max |a| {scale:.3})");
     assert!(scale > 1e-3, "degenerate actions (max |a| {scale})");
-    assert!(d <= ACTION_TOL, "crosta vs twin actions differ by {d} > {ACTION_TOL}");
+    assert!(
+        d <= ACTION_TOL,
+        "crosta vs twin actions differ by {d} > {ACTION_TOL}"
+    );
 
     // Bad input: one line, non-zero exit.
     let o = Command::new(&py)
         .arg(script("torch_train.py"))
-        .args(["--data", &path("no-such-dir"), "--out", &path("x.safetensors")])
+        .args([
+            "--data",
+            &path("no-such-dir"),
+            "--out",
+            &path("x.safetensors"),
+        ])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
