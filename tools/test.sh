@@ -4,7 +4,8 @@
 # CPU-render runtime for camera observations (--cpu-render: ~70 s and 64 MB the first time),
 # then runs the workspace tests — which include the PyTorch-twin equality tests and the
 # torchrun/DDP training test (tools/tests/torch_train.rs, ~1-2 min) — and the real-ManiSkill
-# tests. If only the --cpu-render part fails (e.g. no Debian archive reachable), the venv is still set up and the camera test skips itself, saying why.
+# tests. If only the --cpu-render part fails (e.g. no Debian archive reachable), the venv is
+# still set up and the camera test skips itself, saying why.
 # Set CROSTA_SKIP_VENV_SETUP=1 to run only the Rust tests on a machine without network access
 # (the Python-backed tests then skip themselves and say so).
 set -euo pipefail
