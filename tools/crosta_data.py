@@ -279,7 +279,7 @@ class Dataset:
             out[f"{name}.mean"], out[f"{name}.std"] = stats(rows, floor)
         return out
 
-    def supervised_rows(self, samples, window_len):
+    def supervised_rows(self, samples):
         """Rows of ``samples`` that count in the loss (clean and not padding)."""
         return sum(int(self.clean[ep][s : s + n].sum()) for _, (ep, s, n) in samples)
 

@@ -182,7 +182,7 @@ def parse_args(argv):
     ap.add_argument("--arch", default="sta", choices=sorted(torch_twin.ARCHS))
     ap.add_argument("--config", default="small", help="small, paper or a TOML file of overrides")
     ap.add_argument("--out", required=True, help="policy checkpoint to write (.safetensors)")
-    ap.add_argument("--init", default="", help="start from this crosta checkpoint's weights (and its normalizer, if any)")
+    ap.add_argument("--init", default="", help="start from this crosta checkpoint's weights, config (--config is then ignored) and normalizer, if any")
     ap.add_argument("--resume", action="store_true", help="continue the run of --out from --out.state.pt")
     ap.add_argument("--steps", type=int, default=10_000, help="total optimizer steps (sets the cosine schedule)")
     ap.add_argument("--stop-at", type=int, default=0, help="stop (checkpointed, resumable) after this many steps")
@@ -315,7 +315,7 @@ def train(a):
         fwd = nn.parallel.DistributedDataParallel(
             fwd, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=not always_masked
         )
-    params = [p for p in model.parameters()]
+    params = list(model.parameters())
     opt = torch.optim.AdamW(params, lr=f32(a.lr), weight_decay=f32(a.weight_decay), betas=(0.9, 0.999), eps=1e-8)
     if state:
         opt.load_state_dict(state["optimizer"])
@@ -342,7 +342,7 @@ def train(a):
     end = min(a.stop_at, a.steps) if a.stop_at else a.steps
     for s in range(start, end):
         samples = sampler.batch(s, a.batch)
-        total = ds.supervised_rows(samples, a.window_len)
+        total = ds.supervised_rows(samples)
         lr = lr_at(a, s)
         opt.zero_grad(set_to_none=True)
         loss, grad_norm = 0.0, 0.0
