@@ -75,6 +75,7 @@ FINGERS = list(range(11, 25))
 ARM_RANGE = 0.2  # pd_joint_delta_pos range of torso and arms (rad per step)
 FINGER_RANGE = 0.5
 GAIN = 3.0  # as in maniskill_expert.py: the PD covers about a third of a delta per step
+SQUEEZE_GAIN = 2.0  # gain multiplier on the arms while squeezing or holding
 MAX_JOINT_STEP = 0.12  # largest arm joint change asked per step (rad)
 TORSO_FREE_RANGE = 0.4  # the two-hand least squares may turn the torso this far (rad) off
 MAX_TORSO_STEP = 0.06  # largest torso turn asked per step (rad)
@@ -100,6 +101,15 @@ PLACE = np.array([-0.05, 0.40])  # where the box centre is put on the other tabl
 # box put down inside it by its own place point: the episode ends as a success right there, so
 # a "wrong target" flag would count as a recovery that never happened.
 GOAL_X, GOAL_Y = (-0.76, 0.76), (0.32, 0.98)
+SLIP_TOL = 0.035  # the seen box this far (m, horizontal) from where it sat between the hands at
+# the grasp: the grip counts as lost (a normal carry moves it under 2 cm)
+OPEN_BACK = 0.05  # opening hands also move this far toward the robot (m)
+SETTLE_LIFT = 0.05  # carrying height while the grip settles (m; a slip here drops the box softly)
+RELEASE_STEPS = 8  # steps of opening the hands (outward along the palm normals, then up)
+RETARGET = 0.04  # a pre-grasp target that jumps this far (m) in one step: approach from above again
+RAISE_STEPS = 5  # after such a jump the hands first rise straight up this many steps
+SETTLE_STEPS = 8  # steps a new grip is held (lifting) before the torso turns with the box
+STUCK_STEPS = 15  # steps without closing in on the over-the-faces targets: turn again from the start pose
 HAND_LINKS = {"left": ("left_palm_link", "left_three_link", "left_five_link"),
               "right": ("right_palm_link", "right_three_link", "right_five_link")}
 
@@ -140,6 +150,11 @@ class UnitreeG1TransportBoxExpert:
         self.releasing = 0
         self.released = False
         self.near_pre = False
+        self.grip = None  # the seen box's xy in the hands' frame at the grasp
+        self.open_from = None  # {side: (tcp position, palm normal, finger direction)} at a release
+        self.last_pre = None
+        self.raising = 0
+        self.held_steps = 0
 
     # --- state ------------------------------------------------------------------------------
 
@@ -246,10 +261,44 @@ class UnitreeG1TransportBoxExpert:
         right = box_p - a * (half - inset) + side
         return (left, -a, -b), (right, a, -b)
 
+    def hands_frame(self):
+        """(midpoint of the two tcps, unit horizontal axis right → left hand) in the world."""
+        lcur = np.asarray(_sp(self.agent.left_tcp.pose).p, dtype=np.float64)
+        rcur = np.asarray(_sp(self.agent.right_tcp.pose).p, dtype=np.float64)
+        axis = (lcur - rcur) * [1.0, 1.0, 0.0]
+        return (lcur + rcur) / 2.0, axis / max(np.linalg.norm(axis), 1e-9)
+
+    def in_hands(self, p):
+        """Horizontal position of world point p in the hands' frame (along, across the axis)."""
+        mid, axis = self.hands_frame()
+        d = np.asarray(p, dtype=np.float64) - mid
+        return np.array([d @ axis, d @ np.array([-axis[1], axis[0], 0.0])])
+
+    def start_release(self, steps=RELEASE_STEPS):
+        """Open the hands: each backs off along its own palm normal (no box pose needed)."""
+        q = self.qpos()
+        self.pm.compute_forward_kinematics(q)
+        self.open_from = {}
+        for side in ("left", "right"):
+            p, n, x = self.hand_fk(q, side)
+            world = self.root * _sp_p(p)
+            rot = _rotmat(self.root)
+            self.open_from[side] = (np.asarray(world.p, dtype=np.float64), rot @ n, rot @ x)
+        self.releasing = steps
+        self.carry = None
+        self.grip = None
+        self.descending = False
+        self.squeezing = 0
+        self.best_pre, self.pre_stall = np.inf, 0
+        self.best_high, self.high_stall = np.inf, 0
+
     def act(self, dx=0.0, dy=0.0, dtheta=0.0, target="none"):
         u = self.u
         box_true = _sp(u.box.pose)
-        box_seen = _yaw_offset(box_true, dx, dy, dtheta) if target in ("object", "both") else box_true
+        # The task's only world element in its state is the box (the goal is a whole table, so
+        # an offset place point changes nothing): a goal window, opened while carrying, offsets
+        # the held box as seen, as well as the place point.
+        box_seen = _yaw_offset(box_true, dx, dy, dtheta) if target in ("object", "goal", "both") else box_true
         place = PLACE + np.array([dx, dy]) if target in ("goal", "both") else PLACE
         bp = np.asarray(box_true.p, dtype=np.float64)
         q = self.qpos()
@@ -257,36 +306,54 @@ class UnitreeG1TransportBoxExpert:
         rot_root = _rotmat(root_inv)
         to_root = lambda p: np.asarray((root_inv * _sp_p(p)).p, dtype=np.float64)
         failure = FAIL_NONE
+        seen_p = np.asarray(box_seen.p, dtype=np.float64)
+        seen_yaw = _yaw_of(box_seen)
 
         both = self.contact("left") > CONTACT_N and self.contact("right") > CONTACT_N
-        self.contact_steps = self.contact_steps + 1 if both else 0
+        self.contact_steps = self.contact_steps + 1 if both and self.releasing == 0 else 0
         holding = self.contact_steps >= HELD_STEPS
+        if holding and self.grip is None:
+            self.grip = self.in_hands(seen_p)
+        if holding and np.linalg.norm(self.in_hands(seen_p) - self.grip) > SLIP_TOL:
+            # The box, as seen, is no longer where it sat between the hands: the grip counts
+            # as lost; open the hands and grasp it again where it is seen. Off the table this
+            # drops the box (the truth: it was held).
+            # Over the goal table that is a put-down, judged by where the box lands.
+            if not _on_goal_table(bp):
+                failure = FAIL_DROPPED if bp[2] > TABLE_Z + 0.01 else FAIL_MISSED_GRASP
+            self.start_release()
+            holding = False
+            self.contact_steps = 0
         if self.was_held and not both and self.releasing == 0 and not self.lowering and not self.released:
             failure = FAIL_DROPPED
         self.was_held = holding
         if not holding:
             self.carry = None
+            self.grip = None
+            self.held_steps = 0
             if self.lowering and self.releasing == 0:
                 # Slipped out while lowering: let go as a release.
                 self.lowering = False
                 self.released = True
-                self.releasing = 8
+                self.start_release()
                 if not _on_goal_table(bp):
                     failure = FAIL_WRONG_TARGET
         at_place = _on_goal_table(bp) and bp[2] < TABLE_Z + 0.01
 
         torso_want = q[TORSO]
+        torso_fixed = False
         joint_pose = False
-        seen_p = np.asarray(box_seen.p, dtype=np.float64)
-        seen_yaw = _yaw_of(box_seen)
         if self.releasing > 0:
-            # Opening: hands outward from the faces, then up.
+            # Opening: hands back along their palm normals and a little toward the robot (the
+            # thumbs, hooked round the box's near edge, draw it closer rather than push it
+            # away), then up.
             self.releasing -= 1
-            inset = -OUTSIDE - 0.04
-            (lp, ln, lx), (rp, rn, rx) = self.hand_targets(bp, _yaw_of(box_true), inset)
+            (lp, ln, lx), (rp, rn, rx) = self.open_from["left"], self.open_from["right"]
             lift = 0.0 if self.releasing > 3 else 0.08
-            lp, rp = lp + [0, 0, lift], rp + [0, 0, lift]
+            lp = lp - ln * (OUTSIDE + 0.04) - lx * OPEN_BACK + [0, 0, lift]
+            rp = rp - rn * (OUTSIDE + 0.04) - rx * OPEN_BACK + [0, 0, lift]
             self.near_pre = False
+            self.last_pre = None
         elif holding:
             self.squeezing = 0
             self.descending = False
@@ -303,12 +370,14 @@ class UnitreeG1TransportBoxExpert:
             local, yaw_local = self.carry
             want_p = np.asarray(self.root.p, dtype=np.float64) + _rot_z(th_next) @ local
             yaw = yaw_local + th_next
-            lifted = bp[2] > TABLE_Z + LIFTED
+            self.held_steps += 1
+            # Lift first (and let the grip settle), then turn.
+            lifted = bp[2] > TABLE_Z + LIFTED and self.held_steps > SETTLE_STEPS
             if not lifted and abs(want_angle - q[TORSO]) > 0.15:
-                th_next = q[TORSO]  # lift first, then turn
+                th_next = q[TORSO]
                 want_p = np.asarray(self.root.p, dtype=np.float64) + _rot_z(th_next) @ local
                 yaw = yaw_local + th_next
-                want_p[2] = TABLE_Z + LIFT
+                want_p[2] = TABLE_Z + (SETTLE_LIFT if self.held_steps <= SETTLE_STEPS else LIFT)
             elif abs(want_angle - q[TORSO]) > 0.15:
                 torso_want = want_angle
                 want_p[2] = TABLE_Z + LIFT
@@ -329,7 +398,7 @@ class UnitreeG1TransportBoxExpert:
                     want_p[2] = max(TABLE_Z + 0.002, bp[2] - 0.03)
                     if bp[2] < TABLE_Z + 0.006:
                         self.lowering = False
-                        self.releasing = 8
+                        self.start_release()
                         self.released = True
                         if not _on_goal_table(bp):
                             failure = FAIL_WRONG_TARGET
@@ -349,6 +418,15 @@ class UnitreeG1TransportBoxExpert:
             lcur = np.asarray(_sp(self.agent.left_tcp.pose).p)
             rcur = np.asarray(_sp(self.agent.right_tcp.pose).p)
             (lo, ln, lx), (ro, rn, rx) = self.hand_targets(seen_p, seen_yaw, -OUTSIDE)
+            if self.last_pre is not None and max(np.linalg.norm(lo - self.last_pre[0]), np.linalg.norm(ro - self.last_pre[1])) > RETARGET:
+                # The box is seen somewhere else: over its faces' outside again, not across it.
+                self.descending = False
+                self.squeezing = 0
+                self.best_pre, self.pre_stall = np.inf, 0
+                self.best_high, self.high_stall = np.inf, 0
+                self.raising = RAISE_STEPS
+                self.raise_from = (lcur, rcur)
+            self.last_pre = (lo, ro)
             pre_err = max(np.linalg.norm(lcur - lo), np.linalg.norm(rcur - ro))
             above = lambda p: p + [0, 0, ABOVE]
             high_err = max(np.linalg.norm(lcur - above(lo)), np.linalg.norm(rcur - above(ro)))
@@ -370,7 +448,14 @@ class UnitreeG1TransportBoxExpert:
             elif self.descending:
                 self.pre_stall += 1
             at_pre = pre_err < 0.025 or (pre_err < 0.10 and self.pre_stall >= 4)
-            if self.squeezing == 0 and not at_pre:
+            if self.raising > 0 and self.facing:
+                # Straight up from where the hands are, the torso still (not sweeping the box).
+                self.raising -= 1
+                lp, rp = self.raise_from[0] + [0, 0, ABOVE], self.raise_from[1] + [0, 0, ABOVE]
+                torso_want = q[TORSO]
+                torso_fixed = True
+                self.near_pre = False
+            elif self.squeezing == 0 and not at_pre:
                 # Over the faces' outside first, then down to them (never through the box).
                 if high_err < self.best_high - 0.003:
                     self.best_high, self.high_stall = high_err, 0
@@ -378,6 +463,9 @@ class UnitreeG1TransportBoxExpert:
                     self.high_stall += 1
                 if high_err < 0.04 or (high_err < 0.10 and self.high_stall >= 4):
                     self.descending = True
+                elif not self.descending and self.high_stall >= STUCK_STEPS:
+                    self.facing = False  # out of reach from here: turn again, arms raised
+                    self.best_high, self.high_stall = np.inf, 0
                 lp, rp = (lo, ro) if self.descending else (above(lo), above(ro))
             else:
                 self.squeezing += 1
@@ -387,12 +475,11 @@ class UnitreeG1TransportBoxExpert:
                     self.descending = False
                     self.best_pre, self.pre_stall = np.inf, 0
                     self.best_high, self.high_stall = np.inf, 0
-                    self.squeezing = 0
-                    self.releasing = 4
+                    self.start_release(4)
         # Joint deltas: the torso turns on its own (bounded) while it is far from the wanted
         # angle; near it, it joins the arms in the two-hand least squares.
         dq = np.zeros(25)
-        torso_free = (self.facing and not holding) or (holding and abs(torso_want - q[TORSO]) < 0.15 and torso_want != q[TORSO])
+        torso_free = (self.facing and not holding and not torso_fixed) or (holding and abs(torso_want - q[TORSO]) < 0.15 and torso_want != q[TORSO])
         q_next = q.copy()
         if not torso_free:
             dq[TORSO] = float(np.clip(torso_want - q[TORSO], -MAX_TORSO_STEP, MAX_TORSO_STEP))
@@ -410,10 +497,15 @@ class UnitreeG1TransportBoxExpert:
             joints, d = self.arms_step(q_next, targets, torso_free, rng)
             dq[joints] += d
         a = np.zeros(25)
-        a[:11] = GAIN * dq[:11] / ARM_RANGE
+        # Pressing on the box, the asked joint change is the squeeze force: a higher gain
+        # there holds the 4 kg box even with the arms near full reach.
+        gain = GAIN * (SQUEEZE_GAIN if (holding or self.squeezing > 0) and self.releasing == 0 else 1.0)
+        a[:11] = gain * dq[:11] / ARM_RANGE
+        a[TORSO] = GAIN * dq[TORSO] / ARM_RANGE
         a[FINGERS] = GAIN * (0.0 - q[FINGERS]) / FINGER_RANGE
         a = np.clip(a, -1.0, 1.0).astype(np.float32)
-        near_goal = holding and abs(self.face_angle(PLACE) - q[TORSO]) < 0.3
+        # Carrying has started (the goal phase): a box misperceived here is dropped.
+        near_goal = holding
         return a, (bool(holding), bool(self.near_pre and not holding), bool(near_goal), int(failure))
 
 
