@@ -14,43 +14,56 @@ What it observes: the joint positions, both palms' poses, the box pose (as seen:
 perturbation window) and the contact forces between each hand and the box.
 
 Method: a closed-loop two-hand Cartesian expert. Every step it derives the phase from the state
-— holding (both hands press on the box with more than 10 N, as ManiSkill's own grasp test) or
-not, where the box is — and then
+— holding (both hands press on the box with more than 10 N, as ManiSkill's own grasp test, and
+the box as seen still sits where it sat between the hands at the grasp) or not, where the box
+is — and then
 1. turns the torso (one joint, a bounded step toward the wanted angle) with the arms raised
    sideways in the start pose, clear of the box, until it faces the box;
 2. gives each hand a target on the box's end face (its ±x face, 9 cm toward the robot, 5 cm
    above the centre) with the palm facing the face and the fingers level, pointing away from
    the robot: first 10 cm above and 8 cm outside the face, then down, then `SQUEEZE` inside it
-   — the arms' PD drives pressing on the box are the squeeze force (fingers flat; the thumbs,
-   which stick out of the palm, hook round the box's near edge);
+   — the arms' PD drives pressing on the box are the squeeze force (arm gain doubled while
+   pressing, `SQUEEZE_GAIN`, so a box near the arms' full reach is held too; fingers flat; the
+   thumbs, which stick out of the palm, hook round the box's near edge). When the box is seen
+   somewhere else (its pre-grasp targets jump by more than 4 cm in a step) the hands first rise
+   straight up, the torso still, so they never sweep across the box;
 3. solves both 5-joint arms (and, while grasping, the torso within 0.4 rad of the facing
    angle) by damped least squares on both palms' positions, normals and finger directions
    (numerical Jacobian of SAPIEN's pinocchio forward kinematics, joint limits applied, warm
    started from the previous solution) and outputs the clipped joint deltas. Holding, it lifts
-   the box (its target anchored in the torso frame at the grasp, so the target does not chase
-   the box the hands move), turns to the other table, moves the box over the place point,
-   lowers it and opens the hands outward.
+   the box 5 cm and lets the grip settle for `SETTLE_STEPS` (its target anchored in the torso
+   frame at the grasp, so the target does not chase the box the hands move), then lifts it to
+   16 cm, turns to the other table, moves the box over the place point, lowers it and opens
+   the hands: each backs off along its own palm normal and 5 cm toward the robot (so the
+   thumbs draw the box closer instead of pushing it away), then up.
 Nothing is planned ahead, so after a perturbation window the next step acts on the truth: hands
-that closed on nothing (missed grasp) back off and re-approach; a box dropped back on a table
-is grasped again there; a box put down off the goal table's success region (wrong target, e.g.
-near its edge after a perturbed place point) is grasped again and moved.
+that closed on nothing (missed grasp) back off and re-approach; a box dropped back on the table
+is grasped again there; a box put down off the goal table's success region (wrong target) is
+grasped again and moved.
+
+Perturbations. Object windows (`near_object`: both hands within 8 cm of their outside-the-face
+targets, about to squeeze) offset the box as seen: the hands squeeze where it is not (missed
+grasp) or push it. ManiSkill's goal is the whole other table, so an offset place point cannot
+make a mistake, and the box is the task's only world element in the state; so a goal window —
+opened while carrying, `near_goal` is set from the first held step, when the carry toward the
+goal starts — offsets the held box as seen (and the place point). The expert then sees the box
+out of its grip (more than `SLIP_TOL` from where it sat between the hands), opens the hands to
+grasp it where it is seen, and the box, lifted 5 cm over its own table, drops back on it; after
+the window it is grasped again where it truly lies.
 
 Failures it reports: missed grasp (hands at the squeeze targets, no two-hand contact within
-`GRASP_STEPS`), dropped (contact lost while carrying, before facing the goal table), wrong
-target (put down off the goal table's success region). Trigger flags: `near_object` — both hands within 8 cm of their outside-the-face
-targets, about to squeeze; `near_goal` — carrying, torso within 0.3 rad of the place angle.
-Goal windows rarely make it fail: an offset place point (5–12 cm) still lies inside the goal
-table's success region, so the recoveries come from the grasp (object windows).
+`GRASP_STEPS`, or a grip given up while the box still rests on the table), dropped (contact lost
+while carrying, or a grip given up in the air, before facing the goal table), wrong target (put
+down off the goal table's success region). A grip given up over the goal table is a put-down,
+judged by where the box lands: ManiSkill ends the episode as a success as soon as the box rests
+there released, so a flag would count a recovery that never happened.
 
-Measured (`crosta collect --env maniskill:UnitreeG1TransportBox-v1 --episodes 60 --seed 0`, the
-defaults: perturb-prob 0.8, windows of 15–25 steps, 250-step limit): success 0.567, recovery
-episodes 0.317 — below the issue's floors (0.7 / 0.4). Without perturbations 17 of 20 seeds
-succeed (90–130 steps); the losses come from object windows: a squeeze at the offset box pose
-pushes or turns the box (up to 50 degrees) to where the spread arms no longer reach it.
+MEASURED_PLACEHOLDER
 
-What fails when it fails: a box lying far (y beyond about -0.40) or pushed away by a perturbed
-squeeze leaves the spread arms' reach, so the squeeze never closes and the expert retries until
-the step limit; a box dropped onto the floor cannot be reached (the legs are fixed).
+What fails when it fails: a box lying far (y beyond about -0.45) or turned by a perturbed
+squeeze leaves the spread arms' reach, so the squeeze never closes (or holds too weakly and
+drops it again) and the expert retries until the step limit; a box dropped onto the floor
+cannot be reached (the legs are fixed).
 """
 
 import numpy as np
