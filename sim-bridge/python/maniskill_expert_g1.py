@@ -58,10 +58,16 @@ down off the goal table's success region). A grip given up over the goal table i
 judged by where the box lands: ManiSkill ends the episode as a success as soon as the box rests
 there released, so a flag would count a recovery that never happened.
 
-MEASURED_PLACEHOLDER
+Measured (`crosta collect --env maniskill:UnitreeG1TransportBox-v1 --episodes 60 --seed 0`, the
+defaults: perturb-prob 0.8, windows of 15–25 steps, 250-step limit): success 0.667, recovery
+episodes 0.483 — the recovery floor (0.4) is met, the success floor (0.7) is not. Unperturbed
+episodes are the weak part: 8 of 13 succeed (the earlier expert, before the carry-window drop,
+fails 4 of the same 5 seeds); perturbed ones succeed 32 of 47, 27 of them after a failure.
 
-What fails when it fails: a box lying far (y beyond about -0.45) or turned by a perturbed
-squeeze leaves the spread arms' reach, so the squeeze never closes (or holds too weakly and
+What fails when it fails: a box turned near 30 degrees (the most the task's reset turns it)
+leaves a hand's over-the-face target out of reach, and the hands circle over the box without
+coming down (most unperturbed failures); a box lying far (y beyond about -0.45) or turned by a
+perturbed squeeze leaves the spread arms' reach, so the squeeze never closes (or holds too weakly and
 drops it again) and the expert retries until the step limit; a box dropped onto the floor
 cannot be reached (the legs are fixed).
 """
