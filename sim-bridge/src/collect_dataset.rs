@@ -142,33 +142,27 @@ pub fn collect_to_dataset(
         camera: opts.camera,
         image_size: opts.image_size,
         max_episode_steps: opts.max_episode_steps,
+        workers: None,
     };
     let spec = make_env(env_id, &env_opts)?.spec().clone();
     let expert = expert_id(kind);
     let mut writer = open_writer(env_id, expert, &spec, opts, out_dir)?;
     let start = writer.next_episode();
     progress(start.min(opts.episodes), opts.episodes);
-    if start < opts.episodes {
-        let workers = opts.threads.clamp(1, opts.episodes - start);
-        let mut done = start;
-        let mut append = |rec: EpisodeRecord| -> BridgeResult<()> {
-            writer.append(rec)?;
-            done += 1;
-            progress(done, opts.episodes);
-            Ok(())
-        };
-        if workers == 1 {
-            let mut env = make_env(env_id, &env_opts)?;
-            let mut exp = make_expert(env_id)?;
-            for i in start..opts.episodes {
-                let seed = opts.seed.wrapping_add(i as u64);
-                let ep = collect_episode(env.as_mut(), exp.as_mut(), &opts.perturb, seed)?;
-                append(episode_to_record(&ep, expert))?;
-            }
-        } else {
-            parallel(env_id, &env_opts, opts, start, workers, expert, &mut append)?;
-        }
-    }
+    let workers = opts.threads.clamp(1, opts.episodes.saturating_sub(start).max(1));
+    let make = |_worker: usize| -> BridgeResult<EpisodeCollector<'_>> {
+        let (mut env, mut exp) = (make_env(env_id, &env_opts)?, make_expert(env_id)?);
+        Ok(Box::new(move |i: usize| {
+            let seed = opts.seed.wrapping_add(i as u64);
+            let ep = collect_episode(env.as_mut(), exp.as_mut(), &opts.perturb, seed)?;
+            Ok(episode_to_record(&ep, expert))
+        }))
+    };
+    collect_parallel(start, opts.episodes, workers, &make, &mut |i, rec| {
+        writer.append(rec)?;
+        progress(i + 1, opts.episodes);
+        Ok(())
+    })?;
     writer.finish()?;
     Ok(DatasetStats::of(&Dataset::open(out_dir)?))
 }
@@ -221,36 +215,45 @@ pub(crate) fn open_writer(
     })
 }
 
-/// Worker w collects episodes start+w, start+w+W, …; the caller appends them in index order.
-fn parallel(
-    env_id: &str,
-    env_opts: &EnvOptions,
-    opts: &CollectOptions,
+/// One collection worker: episode i (seed `seed + i`) as a record.
+pub(crate) type EpisodeCollector<'a> = Box<dyn FnMut(usize) -> BridgeResult<EpisodeRecord> + 'a>;
+
+/// The one collection loop of every backend: `workers` collectors, each made by `make(w)` on a
+/// thread of its own, take episode indices `start..end` as they become free; `append(i, record)`
+/// sees the records in index order, so the dataset does not depend on `workers`. The first
+/// error (by index) stops the collection after the episodes before it were appended.
+pub(crate) fn collect_parallel<'a>(
     start: usize,
+    end: usize,
     workers: usize,
-    expert: &str,
-    append: &mut dyn FnMut(EpisodeRecord) -> BridgeResult<()>,
+    make: &(dyn Fn(usize) -> BridgeResult<EpisodeCollector<'a>> + Sync),
+    append: &mut dyn FnMut(usize, EpisodeRecord) -> BridgeResult<()>,
 ) -> BridgeResult<()> {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    if start >= end {
+        return Ok(());
+    }
+    let next_index = AtomicUsize::new(start);
+    let stop = AtomicBool::new(false);
     std::thread::scope(|scope| {
-        let (tx, rx) = mpsc::sync_channel::<(usize, BridgeResult<EpisodeRecord>)>(2 * workers);
-        for w in 0..workers {
-            let tx = tx.clone();
+        let (tx, rx) = mpsc::channel::<(usize, BridgeResult<EpisodeRecord>)>();
+        for w in 0..workers.max(1) {
+            let (tx, next_index, stop) = (tx.clone(), &next_index, &stop);
             scope.spawn(move || {
-                let setup = || -> BridgeResult<_> {
-                    Ok((make_env(env_id, env_opts)?, make_expert(env_id)?))
-                };
-                let (mut env, mut exp) = match setup() {
-                    Ok(x) => x,
+                let mut collect = match make(w) {
+                    Ok(c) => c,
                     Err(e) => {
-                        let _ = tx.send((start + w, Err(e)));
+                        let i = next_index.fetch_add(1, Ordering::SeqCst);
+                        let _ = tx.send((i.min(end - 1), Err(e)));
                         return;
                     }
                 };
-                for i in (start + w..opts.episodes).step_by(workers) {
-                    let seed = opts.seed.wrapping_add(i as u64);
-                    let r = collect_episode(env.as_mut(), exp.as_mut(), &opts.perturb, seed)
-                        .map(|ep| episode_to_record(&ep, expert))
-                        .map_err(BridgeError::from);
+                while !stop.load(Ordering::SeqCst) {
+                    let i = next_index.fetch_add(1, Ordering::SeqCst);
+                    if i >= end {
+                        return;
+                    }
+                    let r = collect(i);
                     let failed = r.is_err();
                     // A closed channel means the collector stopped (error or interruption).
                     if tx.send((i, r)).is_err() || failed {
@@ -261,18 +264,36 @@ fn parallel(
         }
         drop(tx);
         let mut ready: BTreeMap<usize, EpisodeRecord> = BTreeMap::new();
+        let mut first_error: Option<(usize, BridgeError)> = None;
         let mut next = start;
-        while next < opts.episodes {
+        while next < end {
             let Ok((i, r)) = rx.recv() else {
-                return Err(invalid("a collection worker stopped unexpectedly".into()));
+                break;
             };
-            ready.insert(i, r?);
+            match r {
+                Ok(rec) => {
+                    ready.insert(i, rec);
+                }
+                Err(e) => {
+                    stop.store(true, Ordering::SeqCst);
+                    if first_error.as_ref().is_none_or(|(j, _)| i < *j) {
+                        first_error = Some((i, e));
+                    }
+                }
+            }
             while let Some(rec) = ready.remove(&next) {
-                append(rec)?;
+                if let Err(e) = append(next, rec) {
+                    stop.store(true, Ordering::SeqCst);
+                    return Err(e);
+                }
                 next += 1;
             }
         }
-        Ok(())
+        match first_error {
+            Some((_, e)) => Err(e),
+            None if next < end => Err(invalid("a collection worker stopped unexpectedly".into())),
+            None => Ok(()),
+        }
     })
 }
 

@@ -56,6 +56,9 @@ pub struct EvalOptions {
     /// Cached steps of the decoder policies with int8 weights
     /// (`EpisodeState::with_int8_weights`).
     pub int8_weights: bool,
+    /// ManiSkill tasks: worker processes for the envs (`Some(0)`: in this process; None: one
+    /// per core up to `num_envs`); see `EnvOptions::workers`.
+    pub workers: Option<usize>,
 }
 
 impl Default for EvalOptions {
@@ -70,6 +73,7 @@ impl Default for EvalOptions {
             step_mode: StepMode::Exact,
             bf16_weights: false,
             int8_weights: false,
+            workers: None,
         }
     }
 }
@@ -89,6 +93,10 @@ pub struct EvalEpisode {
     pub grasped: bool,
     /// Failure events of the episode (missed grasps, collisions, drops, wrong targets).
     pub failures: Vec<FailureKind>,
+    /// Set when the simulator raised or its worker died (the episode counts as failed): the
+    /// last lines of the Python traceback or the dead worker's stderr.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
 }
 
 /// Result of [`evaluate`]; `*_us_per_step` are per batch step (all `num_envs` envs once).
@@ -167,6 +175,7 @@ pub fn env_options_for(policy: &dyn Policy, max_steps: Option<usize>) -> EnvOpti
         camera: cam.is_some(),
         image_size: cam.map_or(EnvOptions::default().image_size, |c| c.height),
         max_episode_steps: max_steps,
+        workers: None,
     }
 }
 
@@ -185,19 +194,24 @@ pub fn evaluate(policy: &dyn Policy, env_id: &str, opts: &EvalOptions) -> Bridge
         return Err(invalid("num_envs must be at least 1".into()));
     }
     let n = opts.num_envs.min(opts.episodes);
-    let env_opts = env_options_for(policy, opts.max_steps);
+    let env_opts = EnvOptions {
+        workers: opts.workers,
+        ..env_options_for(policy, opts.max_steps)
+    };
     let history = opts.history.unwrap_or(policy.config().history);
     let (mut per_seed, mut per_episode) = (vec![], vec![]);
     let (mut policy_secs, mut total_secs, mut steps) = (0.0, 0.0, 0usize);
+    // One set of envs (worker processes) for every seed: `evaluate` resets them.
+    let mut venv = VecEnv::make(env_id, &env_opts, n, eval_base_seed(opts.seeds[0]))?;
+    let diff = policy.spec().incompatibilities(venv.spec());
+    if !diff.is_empty() {
+        return Err(invalid(format!(
+            "the policy was built for another environment than '{env_id}': {}",
+            diff.join("; ")
+        )));
+    }
     for &s in &opts.seeds {
-        let mut venv = VecEnv::make(env_id, &env_opts, n, eval_base_seed(s))?;
-        let diff = policy.spec().incompatibilities(venv.spec());
-        if !diff.is_empty() {
-            return Err(invalid(format!(
-                "the policy was built for another environment than '{env_id}': {}",
-                diff.join("; ")
-            )));
-        }
+        venv.set_base_seed(eval_base_seed(s));
         let mask = if opts.mask_exteroceptive {
             MaskSchedule::paper(n, s)
         } else {
@@ -226,6 +240,7 @@ pub fn evaluate(policy: &dyn Policy, env_id: &str, opts: &EvalOptions) -> Bridge
             success: e.success,
             grasped: e.grasped,
             failures: e.failures.clone(),
+            error: e.error.clone(),
         }));
     }
     let mean =
@@ -314,6 +329,7 @@ mod tests {
             step_mode: StepMode::Cached,
             bf16_weights: true,
             int8_weights: false,
+            workers: None,
         };
         let r = evaluate(p.as_ref(), "planar-peg", &opts).unwrap();
         assert_eq!(r.episodes, 6);

@@ -3,6 +3,7 @@
 
 #![warn(missing_docs)]
 
+pub mod batch_env;
 pub mod bench;
 pub mod collect;
 pub mod collect_dataset;
@@ -26,6 +27,7 @@ pub mod rng;
 pub mod tasks;
 pub mod vec_env;
 
+pub use batch_env::{BatchEnv, LocalEnvs, Stepped};
 pub use bench::bench_rollout;
 pub use collect::{collect_episode, Episode};
 pub use env::{Env, FailureKind, Frames, Observation, StepInfo, StepResult, WorldView};

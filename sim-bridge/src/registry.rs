@@ -17,6 +17,10 @@ pub struct EnvOptions {
     pub image_size: usize,
     /// Override of the task's step limit.
     pub max_episode_steps: Option<usize>,
+    /// ManiSkill tasks in a `VecEnv`: worker processes (`Some(0)`: in this process, one env
+    /// after another; None: one per core, up to the env count). Ignored by embedded tasks.
+    #[serde(default)]
+    pub workers: Option<usize>,
 }
 
 impl Default for EnvOptions {
@@ -25,6 +29,7 @@ impl Default for EnvOptions {
             camera: false,
             image_size: 64,
             max_episode_steps: None,
+            workers: None,
         }
     }
 }

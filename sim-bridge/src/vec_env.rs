@@ -1,6 +1,8 @@
 //! `VecEnv`: many environments stepped together with one batched policy call per step;
-//! each auto-resets on done with the next seed of its own sequence (`base + k·B + i`).
+//! each auto-resets on done with the next seed of its own sequence (`base + k·B + i`). The
+//! stepping itself is a [`BatchEnv`] backend (in-process envs, or ManiSkill worker processes).
 
+use crate::batch_env::{BatchEnv, LocalEnvs};
 use crate::env::{Env, FailureKind, Frames, Observation, WorldView};
 use crate::error::{Result, SimError};
 use crate::registry::{make_env, EnvOptions};
@@ -54,6 +56,9 @@ pub struct EpisodeStats {
     pub grasped: bool,
     /// Failure events the env reported, in order.
     pub failures: Vec<FailureKind>,
+    /// Set when the simulator raised or its worker died (the episode counts as failed): the
+    /// last lines of the Python traceback or of the dead worker's stderr.
+    pub error: Option<String>,
 }
 
 /// Result of stepping the batch once.
@@ -92,7 +97,7 @@ impl EvalStats {
 
 /// A batch of environments with the same spec.
 pub struct VecEnv {
-    envs: Vec<Box<dyn Env>>,
+    envs: Box<dyn BatchEnv>,
     spec: EnvSpec,
     base_seed: u64,
     episode: Vec<u64>,
@@ -105,23 +110,14 @@ pub struct VecEnv {
 }
 
 impl VecEnv {
-    /// A runner over `envs` (at least one, all with compatible specs); call `reset` first.
+    /// A runner over in-process `envs` (at least one, all with compatible specs).
     pub fn new(envs: Vec<Box<dyn Env>>, base_seed: u64) -> Result<Self> {
-        let Some(first) = envs.first() else {
-            return Err(SimError::InvalidOption(
-                "VecEnv needs at least one environment".into(),
-            ));
-        };
-        let spec = first.spec().clone();
-        for e in &envs[1..] {
-            let d = spec.incompatibilities(e.spec());
-            if !d.is_empty() {
-                return Err(SimError::InvalidOption(format!(
-                    "VecEnv specs differ: {}",
-                    d.join("; ")
-                )));
-            }
-        }
+        Ok(Self::from_batch(Box::new(LocalEnvs::new(envs)?), base_seed))
+    }
+
+    /// A runner over any backend; resets every env.
+    pub fn from_batch(envs: Box<dyn BatchEnv>, base_seed: u64) -> Self {
+        let spec = envs.spec().clone();
         let n = envs.len();
         let mut v = VecEnv {
             envs,
@@ -136,15 +132,25 @@ impl VecEnv {
             failures: vec![Vec::new(); n],
         };
         v.reset();
-        Ok(v)
+        v
     }
 
-    /// `n` environments of task `id`.
+    /// `n` environments of task `id`: on a ManiSkill task with `opts.workers` ≠ `Some(0)`, in
+    /// worker processes (see `maniskill::worker_count`); else in-process.
     pub fn make(id: &str, opts: &EnvOptions, n: usize, base_seed: u64) -> Result<Self> {
+        #[cfg(feature = "maniskill")]
+        if let Some(pool) = crate::maniskill::make_worker_pool(id, opts, n)? {
+            return Ok(Self::from_batch(Box::new(pool), base_seed));
+        }
         let envs = (0..n)
             .map(|_| make_env(id, opts))
             .collect::<Result<Vec<_>>>()?;
         Self::new(envs, base_seed)
+    }
+
+    /// Seed sequences start at `base_seed` from the next `reset` (or `evaluate`) on.
+    pub fn set_base_seed(&mut self, base_seed: u64) {
+        self.base_seed = base_seed;
     }
 
     /// Batch size.
@@ -170,18 +176,14 @@ impl VecEnv {
 
     /// Privileged views of every environment (for batched experts).
     pub fn world_views(&self) -> Vec<Option<WorldView>> {
-        self.envs.iter().map(|e| e.world_view()).collect()
+        self.envs.world_views()
     }
 
     /// Restart every environment at episode 0 of its seed sequence.
     pub fn reset(&mut self) -> BatchObs {
         let n = self.envs.len();
-        self.obs = (0..n)
-            .map(|i| {
-                let s = self.seed_for(i, 0);
-                self.envs[i].reset(s)
-            })
-            .collect();
+        let seeds: Vec<u64> = (0..n).map(|i| self.seed_for(i, 0)).collect();
+        self.obs = self.envs.reset_all(&seeds);
         self.episode = vec![0; n];
         self.start = vec![true; n];
         self.len = vec![0; n];
@@ -242,12 +244,18 @@ impl VecEnv {
             success: vec![false; n],
             finished: vec![],
         };
-        for i in 0..n {
-            if active.is_some_and(|m| !m[i]) {
+        let all = vec![true; n];
+        let active = active.unwrap_or(&all);
+        let next_seeds: Vec<u64> = (0..n)
+            .map(|i| self.seed_for(i, self.episode[i] + 1))
+            .collect();
+        let stepped = self.envs.step_all(actions, active, &next_seeds)?;
+        for (i, st) in stepped.into_iter().enumerate() {
+            let Some(st) = st else {
                 self.start[i] = false;
                 continue;
-            }
-            let r = self.envs[i].step(&actions[i * a..(i + 1) * a])?;
+            };
+            let r = st.result;
             self.len[i] += 1;
             self.ret[i] += r.reward;
             self.grasped[i] |= r.info.holding;
@@ -256,25 +264,28 @@ impl VecEnv {
             out.terminated[i] = r.terminated;
             out.truncated[i] = r.truncated;
             out.success[i] = r.success;
-            if r.done() {
-                out.finished.push(EpisodeStats {
-                    env: i,
-                    seed: self.seed_for(i, self.episode[i]),
-                    len: self.len[i],
-                    ret: self.ret[i],
-                    success: r.success,
-                    grasped: std::mem::take(&mut self.grasped[i]),
-                    failures: std::mem::take(&mut self.failures[i]),
-                });
-                self.episode[i] += 1;
-                let s = self.seed_for(i, self.episode[i]);
-                self.obs[i] = self.envs[i].reset(s);
-                self.start[i] = true;
-                self.len[i] = 0;
-                self.ret[i] = 0.0;
-            } else {
-                self.obs[i] = r.obs;
-                self.start[i] = false;
+            match st.next {
+                Some(next) => {
+                    out.finished.push(EpisodeStats {
+                        env: i,
+                        seed: self.seed_for(i, self.episode[i]),
+                        len: self.len[i],
+                        ret: self.ret[i],
+                        success: r.success,
+                        grasped: std::mem::take(&mut self.grasped[i]),
+                        failures: std::mem::take(&mut self.failures[i]),
+                        error: st.error,
+                    });
+                    self.episode[i] += 1;
+                    self.obs[i] = next;
+                    self.start[i] = true;
+                    self.len[i] = 0;
+                    self.ret[i] = 0.0;
+                }
+                None => {
+                    self.obs[i] = r.obs;
+                    self.start[i] = false;
+                }
             }
         }
         out.obs = self.batch_obs();

@@ -1,7 +1,7 @@
 //! `crosta bench rollout`: environment steps per second of a `VecEnv` driven by a random
 //! policy and by freshly initialised STA policies (small / paper presets), policy vs sim time,
-//! for one or several batch sizes (`--num-envs 1,8`: B envs in one process, one batched policy
-//! call per step). Works for embedded and ManiSkill tasks (`--env maniskill:StackCube-v1`).
+//! for one or several batch sizes (`--num-envs 1,8`, one batched policy call per step; ManiSkill
+//! tasks run B envs in B worker processes unless `--workers` says otherwise, 0 = in-process). Works for embedded and ManiSkill tasks (`--env maniskill:StackCube-v1`).
 //! Reports wall time and process CPU time (all threads) of policy vs env steps; the CPU ratio
 //! does not move when other processes share the cores.
 
@@ -38,6 +38,10 @@ pub struct Args {
     /// Environments stepped together; a comma-separated list gives one row per batch size.
     #[arg(long, default_value = "1", value_delimiter = ',', value_name = "B,..")]
     num_envs: Vec<usize>,
+    /// ManiSkill tasks: worker processes [default: one per env, B processes for B envs];
+    /// 0 = step the envs one after another in this process.
+    #[arg(long, value_name = "W")]
+    workers: Option<usize>,
     /// Batch steps per policy (default: 20000 random, 300 sta-small, 60 sta-paper; ManiSkill
     /// tasks: 400, 200, 60, divided by B for B > 1, at least 20).
     #[arg(long, value_name = "N")]
@@ -63,6 +67,8 @@ struct Row {
     policy: String,
     camera: bool,
     num_envs: usize,
+    /// ManiSkill worker processes (0: in this process; embedded tasks: 0).
+    workers: usize,
     step_mode: String,
     /// Threads of the policy step (0: the global pool).
     policy_threads: usize,
@@ -138,15 +144,17 @@ pub fn run(a: Args) -> Result<()> {
         camera: a.camera,
         image_size: a.image_size,
         max_episode_steps: None,
+        workers: None,
     };
     let mut rows: Vec<Row> = vec![];
     // The header comes after the first measurement: making a ManiSkill env with cameras may
     // re-run the process under the CPU-render runtime, which would print it twice.
     let header = || {
         println!(
-            "{:<11}{:>5}{:>14}{:>16}{:>14}{:>12}{:>16}",
+            "{:<11}{:>5}{:>5}{:>14}{:>16}{:>14}{:>12}{:>16}",
             "policy",
             "B",
+            "W",
             "env steps/s",
             "policy µs/step",
             "env µs/step",
@@ -199,9 +207,10 @@ pub fn run(a: Args) -> Result<()> {
             }
             let ratio = |p: f64, e: f64| p / e.max(1e-12);
             println!(
-                "{:<11}{:>5}{:>14.0}{:>16.1}{:>14.1}{:>12.3}{:>16.3}",
+                "{:<11}{:>5}{:>5}{:>14.0}{:>16.1}{:>14.1}{:>12.3}{:>16.3}",
                 row.policy,
                 row.num_envs,
+                row.workers,
                 row.env_steps_per_s,
                 row.policy_us_per_step,
                 row.env_us_per_step,
@@ -228,8 +237,18 @@ fn measure(
     default_steps: &dyn Fn(&str, usize) -> usize,
     pool: Option<&rayon::ThreadPool>,
 ) -> Result<Row> {
+    let maniskill = a.env.starts_with("maniskill:");
+    let workers = if maniskill {
+        a.workers.unwrap_or(num_envs).min(num_envs)
+    } else {
+        0
+    };
+    let opts = EnvOptions {
+        workers: Some(workers),
+        ..opts.clone()
+    };
     let mut venv =
-        VecEnv::make(&a.env, opts, num_envs, 0).with_context(|| format!("--env {}", a.env))?;
+        VecEnv::make(&a.env, &opts, num_envs, 0).with_context(|| format!("--env {}", a.env))?;
     let spec = venv.spec().clone();
     let (t, steps) = match name {
         "random" => {
@@ -269,6 +288,7 @@ fn measure(
         policy: name.to_string(),
         camera: a.camera,
         num_envs,
+        workers,
         step_mode: crosta_sim::eval::step_mode_name(if name == "random" {
             StepMode::Exact
         } else {

@@ -50,9 +50,13 @@ pub struct Args {
     /// Continue an interrupted collection in DIR (same settings required).
     #[arg(long)]
     resume: bool,
-    /// Collection threads (ManiSkill tasks always collect on one).
+    /// Collection threads of embedded tasks.
     #[arg(long, default_value_t = 2, value_name = "N")]
     threads: usize,
+    /// ManiSkill tasks: worker processes, episodes spread over them (the dataset is the same
+    /// for any count) [default: one per core]; 0 = collect in this process on one env.
+    #[arg(long, value_name = "W")]
+    workers: Option<usize>,
     /// Step limit per episode (ManiSkill default: StackCube 200, others 250, room for recovery).
     #[arg(long, value_name = "N")]
     max_steps: Option<usize>,
@@ -137,6 +141,11 @@ pub fn run(a: Args) -> Result<()> {
     for (flag, v, max) in [
         ("--episodes", a.episodes, MAX_EPISODES),
         ("--threads", a.threads, crosta_models::limits::MAX_THREADS),
+        (
+            "--workers",
+            a.workers.unwrap_or(0),
+            crosta_models::limits::MAX_THREADS,
+        ),
         ("--image-size", a.image_size, MAX_IMAGE_SIDE),
         (
             "--episodes-per-shard",
@@ -172,7 +181,15 @@ pub fn run(a: Args) -> Result<()> {
         image_size: a.image_size,
         episodes_per_shard,
         resume: a.resume,
-        threads: a.threads,
+        threads: if a.env.starts_with("maniskill:") {
+            // CollectOptions::threads is the worker-process count on ManiSkill tasks.
+            a.workers
+                .unwrap_or_else(|| crosta_sim::batch_env::worker_count(None, a.episodes))
+        } else if a.workers.is_some() {
+            bail!("--workers applies to ManiSkill tasks; embedded tasks collect on --threads");
+        } else {
+            a.threads
+        },
         max_episode_steps: a.max_steps,
     };
     if a.max_steps == Some(0) {

@@ -39,6 +39,10 @@ pub struct Args {
     /// Environments stepped together.
     #[arg(long, default_value_t = 8, value_name = "B")]
     num_envs: usize,
+    /// ManiSkill tasks: worker processes the envs run in [default: one per core, up to
+    /// --num-envs]; 0 = step them one after another in this process.
+    #[arg(long, value_name = "W")]
+    workers: Option<usize>,
     /// Transformer step mode: exact (window recompute) or cached (incremental).
     #[arg(long, default_value = "exact", value_name = "MODE")]
     step_mode: String,
@@ -68,6 +72,7 @@ pub fn run(a: Args) -> Result<()> {
         ("--seeds (count)", a.seeds.len(), 10_000),
         ("--max-steps", max_steps, MAX_EPISODE_STEPS),
         ("--history", a.history.unwrap_or(0), MAX_HISTORY),
+        ("--workers", a.workers.unwrap_or(0), MAX_ENVS),
     ] {
         check(flag, v, max).map_err(anyhow::Error::msg)?;
     }
@@ -94,6 +99,7 @@ pub fn run(a: Args) -> Result<()> {
         step_mode,
         bf16_weights: a.bf16,
         int8_weights: a.int8,
+        workers: a.workers,
     };
     let r = evaluate(policy.as_ref(), &a.env, &opts)
         .with_context(|| format!("evaluating {} on {}", a.ckpt.display(), a.env))?;
@@ -137,6 +143,17 @@ pub fn run(a: Args) -> Result<()> {
         "per batch step of {} envs: policy {:.0} µs, env {:.0} µs",
         r.num_envs, r.policy_us_per_step, r.env_us_per_step
     );
+    let errors: Vec<_> = r.per_episode.iter().filter(|e| e.error.is_some()).collect();
+    if !errors.is_empty() {
+        println!(
+            "{} episode(s) failed because the simulator raised or its worker died (counted as failures):",
+            errors.len()
+        );
+        for e in errors {
+            let msg = e.error.as_deref().unwrap_or_default();
+            println!("  seed {} env seed {}: {}", e.eval_seed, e.env_seed, msg.replace('\n', "\n    "));
+        }
+    }
     if let Some(path) = &a.json {
         let text = serde_json::to_string_pretty(&r)?;
         crosta_models::atomic_file::write_atomic(path, text.as_bytes())

@@ -16,18 +16,21 @@
 //! the truth again. Failures the expert detects (missed grasp, collision, drop, wrong target)
 //! are recorded per step; `had_recovery` = some failure happened and the episode succeeded.
 //!
-//! ManiSkill calls are serialized process-wide, so collection runs on one env, one thread.
-//! With `camera` every camera of the task is recorded (`rgb.<camera>`, see `ManiSkillEnv::with_cameras`).
+//! In this process ManiSkill calls are serialized, so in-process collection (`threads = 0`)
+//! runs on one env, one thread; with `threads = W ≥ 1` episodes are spread over W worker
+//! processes (`collect_workers`), episode i always from seed `seed + i` and written at position
+//! i, so the dataset does not depend on W. With `camera` every camera of the task is recorded (`rgb.<camera>`, see `ManiSkillEnv::with_cameras`).
 
 use super::env::{to_vec, ManiSkillEnv};
 use super::python::{expert_module, py_error, with_python};
 use crate::collect::Episode;
 use crate::collect_dataset::{episode_to_record, open_writer, CollectOptions};
-use crate::env::{Env, FailureKind, Frames};
+use crate::env::{Env, FailureKind, Frames, Observation, StepResult};
 use crate::error::{Result, SimError};
 use crate::perturb::{PerturbConfig, PerturbTarget, PerturbTrigger, PerturbWindow};
 use crate::policy_runner::BridgeResult;
 use crate::rng::SplitMix64;
+use crosta_core::EnvSpec;
 use crosta_models::data::{Dataset, DatasetStats};
 use pyo3::prelude::*;
 use std::path::Path;
@@ -111,20 +114,7 @@ impl ManiSkillExpert {
 
     /// The action for the current state, seen through `window` (offset) when one is open.
     pub fn act(&mut self, window: Option<&PerturbWindow>) -> Result<(Vec<f32>, ExpertFlags)> {
-        let (dx, dy, dth, target) = match window {
-            Some(w) => (
-                w.dx,
-                w.dy,
-                w.dtheta,
-                match w.target {
-                    PerturbTarget::Object => "object",
-                    PerturbTarget::Goal => "goal",
-                    PerturbTarget::Both => "both",
-                    PerturbTarget::Auto => "object",
-                },
-            ),
-            None => (0.0, 0.0, 0.0, "none"),
-        };
+        let (dx, dy, dth, target) = window_args(window);
         with_python(|py| -> Result<_> {
             let out = self
                 .obj
@@ -138,24 +128,86 @@ impl ManiSkillExpert {
             })()
             .map_err(|e| py_error(py, "reading the expert's action", &e))?;
             let action = to_vec(py, &parsed.0)?;
-            let (holding, near_object, near_goal, code) = parsed.1;
-            let failure = match code {
-                1 => Some(FailureKind::MissedGrasp),
-                2 => Some(FailureKind::Collision),
-                3 => Some(FailureKind::Dropped),
-                4 => Some(FailureKind::WrongTarget),
-                _ => None,
-            };
-            Ok((
-                action,
-                ExpertFlags {
-                    holding,
-                    near_object,
-                    near_goal,
-                    failure,
-                },
-            ))
+            Ok((action, ExpertFlags::from_python(parsed.1)))
         })
+    }
+}
+
+/// What the Python expert's `act` takes for a window: `(dx, dy, dtheta, target)`.
+pub(super) fn window_args(window: Option<&PerturbWindow>) -> (f32, f32, f32, &'static str) {
+    match window {
+        Some(w) => (
+            w.dx,
+            w.dy,
+            w.dtheta,
+            match w.target {
+                PerturbTarget::Object => "object",
+                PerturbTarget::Goal => "goal",
+                PerturbTarget::Both => "both",
+                PerturbTarget::Auto => "object",
+            },
+        ),
+        None => (0.0, 0.0, 0.0, "none"),
+    }
+}
+
+impl ExpertFlags {
+    /// Flags from the Python expert's `(holding, near_object, near_goal, failure code)`.
+    pub(super) fn from_python((holding, near_object, near_goal, code): (bool, bool, bool, i64)) -> Self {
+        let failure = match code {
+            1 => Some(FailureKind::MissedGrasp),
+            2 => Some(FailureKind::Collision),
+            3 => Some(FailureKind::Dropped),
+            4 => Some(FailureKind::WrongTarget),
+            _ => None,
+        };
+        ExpertFlags {
+            holding,
+            near_object,
+            near_goal,
+            failure,
+        }
+    }
+}
+
+/// An env with its privileged expert, as the collection loop drives it: in this process
+/// ([`InProcess`]) or in a worker process (`collect_workers::RemoteExpertEnv`).
+pub trait ExpertEnv {
+    /// The env's spec.
+    fn spec(&self) -> &EnvSpec;
+    /// Resets the env with `seed` and the expert after it.
+    fn reset(&mut self, seed: u64) -> Result<Observation>;
+    /// The expert's action for the current state, seen through `window`.
+    fn act(&mut self, window: Option<&PerturbWindow>) -> Result<(Vec<f32>, ExpertFlags)>;
+    /// Steps the env (no auto-reset).
+    fn step(&mut self, action: &[f32]) -> Result<StepResult>;
+}
+
+/// An in-process env and its expert.
+pub struct InProcess<'a> {
+    /// The env.
+    pub env: &'a mut ManiSkillEnv,
+    /// Its expert.
+    pub expert: &'a mut ManiSkillExpert,
+}
+
+impl ExpertEnv for InProcess<'_> {
+    fn spec(&self) -> &EnvSpec {
+        self.env.spec()
+    }
+
+    fn reset(&mut self, seed: u64) -> Result<Observation> {
+        let obs = self.env.try_reset(seed)?;
+        self.expert.reset()?;
+        Ok(obs)
+    }
+
+    fn act(&mut self, window: Option<&PerturbWindow>) -> Result<(Vec<f32>, ExpertFlags)> {
+        self.expert.act(window)
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<StepResult> {
+        self.env.step(action)
     }
 }
 
@@ -259,10 +311,18 @@ pub fn collect_episode(
     cfg: &PerturbConfig,
     seed: u64,
 ) -> Result<Episode> {
+    collect_episode_on(&mut InProcess { env, expert }, cfg, seed)
+}
+
+/// One expert episode from `seed` on any [`ExpertEnv`] (in this process or in a worker).
+pub fn collect_episode_on(
+    env: &mut dyn ExpertEnv,
+    cfg: &PerturbConfig,
+    seed: u64,
+) -> Result<Episode> {
     cfg.validate()?;
     let spec = env.spec().clone();
-    let mut obs = env.try_reset(seed)?;
-    expert.reset()?;
+    let mut obs = env.reset(seed)?;
     let mut perturber = MsPerturber::new(cfg, seed);
     let mut ep = Episode {
         task: spec.task.clone(),
@@ -284,7 +344,7 @@ pub fn collect_episode(
     let mut flags = ExpertFlags::default();
     loop {
         let window = perturber.window_at(ep.len, &flags);
-        let (action, f) = expert.act(window.as_ref())?;
+        let (action, f) = env.act(window.as_ref())?;
         if action.len() != spec.action_dim {
             return Err(SimError::External(format!(
                 "the ManiSkill expert returned {} action values, expected {}",
@@ -324,10 +384,12 @@ pub fn collect_episode(
     Ok(ep)
 }
 
-/// `collect_to_dataset` for ManiSkill task `env_id` (without the `maniskill:` prefix); one env,
-/// one thread (`opts.threads` is ignored), step limit `opts.max_episode_steps` or
-/// [`default_collect_steps`]. A Python exception in an episode recreates the env and retries
-/// that episode once; a second failure is returned as the error (nothing partial is written).
+/// `collect_to_dataset` for ManiSkill task `env_id` (without the `maniskill:` prefix), step
+/// limit `opts.max_episode_steps` or [`default_collect_steps`]: in `opts.threads` worker
+/// processes (`collect_workers`), or with `threads = 0` on one in-process env. A Python
+/// exception (or a dead worker) in an episode recreates the env (restarts the worker) and
+/// retries that episode once; a second failure is returned as the error, naming the episode
+/// (episodes before it are kept: the collection resumes there).
 pub fn collect_to_dataset(
     env_id: &str,
     opts: &CollectOptions,
@@ -339,6 +401,9 @@ pub fn collect_to_dataset(
     let steps = opts
         .max_episode_steps
         .unwrap_or_else(|| default_collect_steps(env_id));
+    if opts.threads > 0 {
+        return super::collect_workers::collect_with_workers(env_id, opts, steps, out_dir, progress);
+    }
     let mut env = if opts.camera {
         ManiSkillEnv::with_cameras(env_id, Some(steps), opts.image_size)?
     } else {

@@ -59,6 +59,11 @@ pub fn python_errors_survived() -> usize {
     ERRORS_SURVIVED.load(Ordering::Relaxed)
 }
 
+/// Counts one Python error (or dead worker) turned into a failed episode.
+pub(super) fn count_survived() {
+    ERRORS_SURVIVED.fetch_add(1, Ordering::Relaxed);
+}
+
 /// Everything the Python side reports about a freshly made env.
 struct Made {
     bridge: Py<PyAny>,
@@ -263,62 +268,71 @@ impl ManiSkillEnv {
         })
     }
 
-    /// Splits `[proprio..., extero...]` by the spec's dimensions and the concatenated camera
-    /// images by the spec's cameras.
-    fn split(&self, mut flat: Vec<f32>, images: Vec<u8>) -> Result<Observation> {
-        let (p, e) = (self.spec.proprio_dim, self.spec.extero_dim);
-        if flat.len() != p + e {
-            return Err(SimError::External(format!(
-                "ManiSkill observation has {} values, expected {p} proprio + {e} extero",
-                flat.len()
-            )));
-        }
-        let cams = &self.spec.cameras;
-        let want: usize = cams.iter().map(|c| c.height * c.width * 3).sum();
-        if images.len() != want {
-            return Err(SimError::External(format!(
-                "ManiSkill camera images have {} bytes, expected {want} for cameras {:?}",
-                images.len(),
-                cams.iter().map(|c| c.name.as_str()).collect::<Vec<_>>()
-            )));
-        }
-        let mut rgb = Vec::with_capacity(cams.len());
-        let mut at = 0;
-        for c in cams {
-            let n = c.height * c.width * 3;
-            let img = TensorU8::new(images[at..at + n].to_vec(), &[c.height, c.width, 3])
-                .map_err(|err| SimError::External(format!("camera {}: {err}", c.name)))?;
-            rgb.push((c.name.clone(), img));
-            at += n;
-        }
-        let extero = flat.split_off(p);
-        Ok(Observation {
-            proprio: flat,
-            extero,
-            rgb,
-        })
+    fn split(&self, flat: Vec<f32>, images: Vec<u8>) -> Result<Observation> {
+        split_obs(&self.spec, flat, images)
     }
 
-    /// The all-zero observation (after a Python error), images included.
     fn zero_obs(&self) -> Observation {
-        Observation {
-            proprio: vec![0.0; self.spec.proprio_dim],
-            extero: vec![0.0; self.spec.extero_dim],
-            rgb: self
-                .spec
-                .cameras
-                .iter()
-                .map(|c| {
-                    (
-                        c.name.clone(),
-                        TensorU8::from_vec(
-                            vec![0; c.height * c.width * 3],
-                            &[c.height, c.width, 3],
-                        ),
-                    )
-                })
-                .collect(),
-        }
+        zero_obs(&self.spec)
+    }
+}
+
+/// Splits `[proprio..., extero...]` by the spec's dimensions and the concatenated camera
+/// images by the spec's cameras.
+pub(super) fn split_obs(spec: &EnvSpec, mut flat: Vec<f32>, images: Vec<u8>) -> Result<Observation> {
+    let (p, e) = (spec.proprio_dim, spec.extero_dim);
+    if flat.len() != p + e {
+        return Err(SimError::External(format!(
+            "ManiSkill observation has {} values, expected {p} proprio + {e} extero",
+            flat.len()
+        )));
+    }
+    let cams = &spec.cameras;
+    let want = image_bytes(spec);
+    if images.len() != want {
+        return Err(SimError::External(format!(
+            "ManiSkill camera images have {} bytes, expected {want} for cameras {:?}",
+            images.len(),
+            cams.iter().map(|c| c.name.as_str()).collect::<Vec<_>>()
+        )));
+    }
+    let mut rgb = Vec::with_capacity(cams.len());
+    let mut at = 0;
+    for c in cams {
+        let n = c.height * c.width * 3;
+        let img = TensorU8::new(images[at..at + n].to_vec(), &[c.height, c.width, 3])
+            .map_err(|err| SimError::External(format!("camera {}: {err}", c.name)))?;
+        rgb.push((c.name.clone(), img));
+        at += n;
+    }
+    let extero = flat.split_off(p);
+    Ok(Observation {
+        proprio: flat,
+        extero,
+        rgb,
+    })
+}
+
+/// Bytes of one observation's camera images (every camera, `[H, W, 3]` each).
+pub(super) fn image_bytes(spec: &EnvSpec) -> usize {
+    spec.cameras.iter().map(|c| c.height * c.width * 3).sum()
+}
+
+/// The all-zero observation (after a Python error), images included.
+pub(super) fn zero_obs(spec: &EnvSpec) -> Observation {
+    Observation {
+        proprio: vec![0.0; spec.proprio_dim],
+        extero: vec![0.0; spec.extero_dim],
+        rgb: spec
+            .cameras
+            .iter()
+            .map(|c| {
+                (
+                    c.name.clone(),
+                    TensorU8::from_vec(vec![0; c.height * c.width * 3], &[c.height, c.width, 3]),
+                )
+            })
+            .collect(),
     }
 }
 
@@ -347,7 +361,7 @@ impl Env for ManiSkillEnv {
                     "\nManiSkill {}: a Python error ended the episode (recreating the env): {msg}",
                     self.env_id
                 );
-                ERRORS_SURVIVED.fetch_add(1, Ordering::Relaxed);
+                count_survived();
                 self.recreate()?;
                 Ok(StepResult {
                     obs: self.zero_obs(),
@@ -449,34 +463,54 @@ fn make(
         };
         let (control_hz, max_steps, action_dim, proprio_layout, extero_layout, cameras) =
             read().map_err(|e| py_error(py, &ctx, &e))?;
-        if image_size.is_some() && cameras.is_empty() {
-            return Err(SimError::InvalidOption(format!(
-                "ManiSkill env `{env_id}` has no cameras (sensor_data is empty)"
-            )));
-        }
-        let spec = EnvSpec {
-            task: format!("maniskill:{env_id}"),
-            backend: "maniskill".into(),
-            control_mode: CONTROL_MODE.into(),
-            proprio_dim: proprio_layout.iter().map(|(_, n)| n).sum(),
-            extero_dim: extero_layout.iter().map(|(_, n)| n).sum(),
-            cameras: cameras
-                .into_iter()
-                .map(|(name, height, width)| CameraSpec {
-                    name,
-                    height,
-                    width,
-                })
-                .collect(),
-            action_dim,
-            control_hz,
-            max_episode_steps: max_steps,
-        };
+        let spec = build_spec(
+            env_id,
+            image_size,
+            (control_hz, max_steps, action_dim),
+            &proprio_layout,
+            &extero_layout,
+            cameras,
+        )?;
         Ok(Made {
             bridge: b.unbind(),
             spec,
             proprio_layout,
             extero_layout,
         })
+    })
+}
+
+/// The spec of ManiSkill env `env_id` from what its Python side reports: `(control_hz,
+/// max_episode_steps, action_dim)`, the layouts and the cameras as (name, height, width).
+pub(super) fn build_spec(
+    env_id: &str,
+    image_size: Option<usize>,
+    (control_hz, max_steps, action_dim): (f32, usize, usize),
+    proprio_layout: &Layout,
+    extero_layout: &Layout,
+    cameras: Vec<(String, usize, usize)>,
+) -> Result<EnvSpec> {
+    if image_size.is_some() && cameras.is_empty() {
+        return Err(SimError::InvalidOption(format!(
+            "ManiSkill env `{env_id}` has no cameras (sensor_data is empty)"
+        )));
+    }
+    Ok(EnvSpec {
+        task: format!("maniskill:{env_id}"),
+        backend: "maniskill".into(),
+        control_mode: CONTROL_MODE.into(),
+        proprio_dim: proprio_layout.iter().map(|(_, n)| n).sum(),
+        extero_dim: extero_layout.iter().map(|(_, n)| n).sum(),
+        cameras: cameras
+            .into_iter()
+            .map(|(name, height, width)| CameraSpec {
+                name,
+                height,
+                width,
+            })
+            .collect(),
+        action_dim,
+        control_hz,
+        max_episode_steps: max_steps,
     })
 }

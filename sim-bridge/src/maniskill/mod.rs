@@ -18,6 +18,11 @@
 //! `rgb.<camera>` `[H, W, 3]` u8 image, with the same state layout (obs_mode
 //! `rgb+state_dict`). Actions are clipped to [-1, 1]; the reward is ManiSkill's `sparse` one.
 //!
+//! Workers (`EnvOptions::workers`, docs/maniskill.md §workers): `VecEnv::make` on a ManiSkill
+//! task runs its envs in worker processes (`pool`, `worker`: the venv's python running
+//! `python/maniskill_worker.py`, driven over pipes), so N envs simulate on up to N cores; with
+//! `workers = Some(0)` they run in this process as below.
+//!
 //! Threads: the GIL is taken only inside bridge calls (Rust-side validation and splitting run
 //! without it), and bridge calls are serialized process-wide, because ManiSkill's seeded
 //! `reset` goes through torch's global RNG. Observations cross as one float32 numpy array,
@@ -25,16 +30,20 @@
 //! Python `bytes`.
 
 pub mod collect;
+pub mod collect_workers;
 mod env;
 pub mod import;
+mod pool;
 mod python;
 pub mod render;
 mod venv;
+mod worker;
 
 #[cfg(test)]
 mod tests;
 
 pub use env::{maniskill_seed, python_errors_survived, Layout, ManiSkillEnv, CONTROL_MODE};
+pub use pool::{make_worker_pool, WorkerPool};
 pub use render::{allow_reexec as allow_cpu_render_reexec, CpuRender, RENDER_ACTIVE_VAR};
 pub use venv::{inspect_venv, venv_dir, venv_from_env, VenvInfo, VENV_ENV_VAR};
 
@@ -65,3 +74,5 @@ pub fn make_maniskill(env_id: &str, opts: &EnvOptions) -> Result<Box<dyn Env>> {
     env.set_recover(true);
     Ok(Box::new(env))
 }
+#[cfg(test)]
+mod worker_tests;

@@ -8,15 +8,15 @@ use pyo3::sync::PyOnceLock;
 use pyo3::types::PyModule;
 
 /// Source of the Python half of the bridge.
-const BRIDGE_SRC: &str = include_str!("../../python/maniskill_bridge.py");
+pub(super) const BRIDGE_SRC: &str = include_str!("../../python/maniskill_bridge.py");
 
 /// Source of the Python experts (loaded on first use, after the bridge activated the venv).
-const EXPERT_SRC: &str = include_str!("../../python/maniskill_expert.py");
+pub(super) const EXPERT_SRC: &str = include_str!("../../python/maniskill_expert.py");
 
 /// Experts kept in files of their own, as (module name, file name, source): loaded after
 /// `EXPERT_SRC` (module `crosta_maniskill_expert`, which they import), each adds its task to
 /// that module's `EXPERTS` table.
-const TASK_EXPERTS: [(&std::ffi::CStr, &std::ffi::CStr, &str); 2] = [
+pub(super) const TASK_EXPERTS: [(&std::ffi::CStr, &std::ffi::CStr, &str); 2] = [
     (
         c"crosta_maniskill_expert_two_robot",
         c"maniskill_expert_two_robot.py",

@@ -190,6 +190,8 @@ fn train_cell(
         max_steps: episode_step_limit(&cell.task, ds.spec().max_episode_steps, spec.eval.max_steps),
         step_mode: spec.step_mode,
         bf16_weights: spec.eval.bf16,
+        // ManiSkill: the envs in worker processes, one per core (EvalOptions::workers).
+        workers: None,
         ..EvalOptions::default()
     });
     let mut validate = |p: &dyn Policy| -> crosta_models::Result<f64> {
@@ -361,6 +363,8 @@ fn evaluate_variant(
         step_mode: spec.step_mode,
         bf16_weights: spec.eval.bf16,
         int8_weights: false,
+        // ManiSkill: the envs in worker processes, one per core (EvalOptions::workers).
+        workers: None,
     };
     let t0 = Instant::now();
     let r = evaluate(policy, &cell.task, &opts)

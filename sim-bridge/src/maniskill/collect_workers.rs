@@ -1,0 +1,213 @@
+//! ManiSkill demonstrations collected in worker processes: `RemoteExpertEnv` is an env and its
+//! Python expert living in a worker (one env per worker), driven step by step by the same
+//! episode loop as in-process collection (`collect_episode_on`: the perturbation windows are
+//! planned here, in Rust); `collect_with_workers` runs W of them through the shared collection
+//! loop (`collect_parallel`: episode i from seed `seed + i`, appended at position i).
+//!
+//! Faults: when an episode fails (Python raised, or the worker died: killed, crashed) the
+//! worker is restarted and the episode retried once from its seed; a second failure stops the
+//! collection with an error naming the episode and the traceback's (or the dead worker's
+//! stderr's) last lines. Episodes before it are written, so `--resume` continues there.
+
+use super::collect::{
+    collect_episode_on, expert_id, window_args, ExpertEnv, ExpertFlags,
+};
+use super::env::{image_bytes, maniskill_seed, split_obs};
+use super::venv::venv_from_env;
+use super::worker::{CallError, Worker, WorkerConfig};
+use crate::collect_dataset::{collect_parallel, episode_to_record, open_writer, CollectOptions, EpisodeCollector};
+use crate::env::{Observation, StepInfo, StepResult};
+use crate::error::{Result, SimError};
+use crate::perturb::PerturbWindow;
+use crate::policy_runner::BridgeResult;
+use crosta_core::EnvSpec;
+use crosta_models::data::{Dataset, DatasetStats};
+use serde_json::json;
+use std::path::Path;
+use std::sync::Mutex;
+
+/// An env and its expert in a worker process.
+pub struct RemoteExpertEnv {
+    cfg: WorkerConfig,
+    worker: Worker,
+}
+
+fn external(e: CallError) -> SimError {
+    SimError::External(e.to_string())
+}
+
+impl RemoteExpertEnv {
+    /// Starts `count` workers in parallel, each with one env and its expert.
+    pub fn start_many(cfg: &WorkerConfig, count: usize) -> Result<Vec<RemoteExpertEnv>> {
+        let mut workers = Vec::with_capacity(count);
+        for _ in 0..count {
+            let mut w = Worker::spawn(cfg)?;
+            w.send_make(cfg, 1).map_err(external)?;
+            workers.push(w);
+        }
+        workers
+            .into_iter()
+            .map(|mut worker| {
+                worker.finish_make(cfg)?;
+                worker
+                    .call(&json!({"cmd": "expert_make", "env": 0}), &[])
+                    .map_err(|e| {
+                        SimError::External(format!("creating the ManiSkill expert: {e}"))
+                    })?;
+                Ok(RemoteExpertEnv {
+                    cfg: cfg.clone(),
+                    worker,
+                })
+            })
+            .collect()
+    }
+
+    /// Replaces the worker by a fresh one (after an episode failed in it).
+    pub fn restart(&mut self) -> Result<()> {
+        let mut fresh = Self::start_many(&self.cfg, 1)?;
+        *self = fresh.pop().expect("one started");
+        Ok(())
+    }
+
+    /// The worker's process id.
+    pub fn pid(&self) -> u32 {
+        self.worker.pid()
+    }
+
+    fn observation(&self, blob: Vec<u8>) -> Result<Observation> {
+        let spec = self.worker.spec();
+        let state = spec.proprio_dim + spec.extero_dim;
+        if blob.len() != state * 4 + image_bytes(spec) {
+            return Err(SimError::External(format!(
+                "a ManiSkill worker sent {} bytes for one observation, expected {}",
+                blob.len(),
+                state * 4 + image_bytes(spec)
+            )));
+        }
+        let (states, images) = blob.split_at(state * 4);
+        let flat = states
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+            .collect();
+        split_obs(spec, flat, images.to_vec())
+    }
+}
+
+impl ExpertEnv for RemoteExpertEnv {
+    fn spec(&self) -> &EnvSpec {
+        self.worker.spec()
+    }
+
+    fn reset(&mut self, seed: u64) -> Result<Observation> {
+        let header = json!({"cmd": "reset", "envs": [0], "seeds": [maniskill_seed(seed)]});
+        let (_, blob) = self.worker.call(&header, &[]).map_err(external)?;
+        self.observation(blob)
+    }
+
+    fn act(&mut self, window: Option<&PerturbWindow>) -> Result<(Vec<f32>, ExpertFlags)> {
+        let (dx, dy, dtheta, target) = window_args(window);
+        let header = json!({"cmd": "expert_act", "env": 0, "dx": dx, "dy": dy,
+                            "dtheta": dtheta, "target": target});
+        let (h, blob) = self.worker.call(&header, &[]).map_err(external)?;
+        let flags: (bool, bool, bool, i64) = serde_json::from_value(h["flags"].clone())
+            .map_err(|e| SimError::External(format!("bad expert flags from a worker: {e}")))?;
+        let action = blob
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+            .collect();
+        Ok((action, ExpertFlags::from_python(flags)))
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<StepResult> {
+        let blob: Vec<u8> = action.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let (h, out) = self
+            .worker
+            .call(&json!({"cmd": "step", "envs": [0]}), &blob)
+            .map_err(external)?;
+        type Row = (f32, bool, bool, bool, usize, bool, bool, Option<String>);
+        let rows: Vec<Row> = serde_json::from_value(h["results"].clone())
+            .map_err(|e| SimError::External(format!("bad step result from a worker: {e}")))?;
+        let Some((reward, terminated, truncated, success, elapsed, holding, _, error)) =
+            rows.into_iter().next()
+        else {
+            return Err(SimError::External("a worker sent no step result".into()));
+        };
+        if let Some(e) = error {
+            return Err(SimError::External(format!("ManiSkill step: Python raised:\n{e}")));
+        }
+        Ok(StepResult {
+            obs: self.observation(out)?,
+            reward,
+            terminated,
+            truncated,
+            success,
+            info: StepInfo {
+                elapsed_steps: elapsed,
+                holding,
+                failures: vec![],
+            },
+        })
+    }
+}
+
+/// Collects `opts.episodes` episodes of ManiSkill task `env_id` with step limit `steps` in
+/// `opts.threads` worker processes (see the module doc).
+pub fn collect_with_workers(
+    env_id: &str,
+    opts: &CollectOptions,
+    steps: usize,
+    out_dir: &Path,
+    progress: &mut dyn FnMut(usize, usize),
+) -> BridgeResult<DatasetStats> {
+    let expert_name = expert_id(env_id)?;
+    let cfg = WorkerConfig {
+        venv: venv_from_env()?,
+        env_id: env_id.to_string(),
+        max_episode_steps: Some(steps),
+        image_size: opts.camera.then_some(opts.image_size),
+    };
+    let workers = opts.threads.clamp(1, opts.episodes.max(1));
+    let envs = RemoteExpertEnv::start_many(&cfg, workers)?;
+    let spec = envs[0].spec().clone();
+    let full_id = format!("{}{env_id}", super::TASK_PREFIX);
+    let opts_stored = CollectOptions {
+        max_episode_steps: Some(spec.max_episode_steps),
+        ..opts.clone()
+    };
+    let mut writer = open_writer(&full_id, expert_name, &spec, &opts_stored, out_dir)?;
+    let start = writer.next_episode();
+    progress(start.min(opts.episodes), opts.episodes);
+    let started: Mutex<Vec<Option<RemoteExpertEnv>>> =
+        Mutex::new(envs.into_iter().map(Some).collect());
+    let make = |w: usize| -> BridgeResult<EpisodeCollector<'_>> {
+        let mut env = started.lock().unwrap_or_else(|p| p.into_inner())[w]
+            .take()
+            .expect("one env per worker");
+        Ok(Box::new(move |i: usize| {
+            let seed = opts.seed.wrapping_add(i as u64);
+            let ep = match collect_episode_on(&mut env, &opts.perturb, seed) {
+                Ok(ep) => ep,
+                Err(first) => {
+                    eprintln!(
+                        "\nepisode {i} (seed {seed}) failed, restarting its worker (pid {}) and retrying: {first}",
+                        env.pid()
+                    );
+                    env.restart()?;
+                    collect_episode_on(&mut env, &opts.perturb, seed).map_err(|e| {
+                        SimError::External(format!(
+                            "episode {i} (seed {seed}) failed twice (the collection resumes at it with --resume): {e}"
+                        ))
+                    })?
+                }
+            };
+            Ok(episode_to_record(&ep, expert_name))
+        }))
+    };
+    collect_parallel(start, opts.episodes, workers, &make, &mut |i, rec| {
+        writer.append(rec)?;
+        progress(i + 1, opts.episodes);
+        Ok(())
+    })?;
+    writer.finish()?;
+    Ok(DatasetStats::of(&Dataset::open(out_dir)?))
+}

@@ -1,0 +1,311 @@
+//! `WorkerPool`: N ManiSkill envs spread over W worker processes (contiguous blocks, worker w
+//! holds envs `w·N/W .. (w+1)·N/W`), behind `BatchEnv`. A vector step sends one message to
+//! every worker (its envs' actions as one float32 buffer) before reading any reply, so the
+//! workers simulate in parallel; each reply carries its envs' observations as one buffer.
+//!
+//! Faults: an exception in one env's step fails that env's episode (the worker rebuilds the
+//! env, the traceback's last lines travel with the episode); a worker that dies or fails a
+//! whole command is restarted and every env it held reports its episode as failed with how the
+//! worker ended and its last stderr lines. Only a worker that cannot be restarted is an error.
+
+use super::env::{image_bytes, maniskill_seed, split_obs, zero_obs, count_survived};
+use super::venv::venv_from_env;
+use super::worker::{CallError, Worker, WorkerConfig};
+use crate::batch_env::{worker_count, BatchEnv, Stepped};
+use crate::env::{Observation, StepInfo, StepResult};
+use crate::error::{Result, SimError};
+use crate::registry::EnvOptions;
+use crosta_core::EnvSpec;
+use serde_json::json;
+
+/// A pool for ManiSkill task `id` (`maniskill:<env id>`) unless `opts.workers` is `Some(0)`
+/// (in-process) or `id` is not a ManiSkill task.
+pub fn make_worker_pool(id: &str, opts: &EnvOptions, n: usize) -> Result<Option<WorkerPool>> {
+    let Some(env_id) = id.strip_prefix(super::TASK_PREFIX) else {
+        return Ok(None);
+    };
+    if opts.workers == Some(0) {
+        return Ok(None);
+    }
+    if opts.max_episode_steps == Some(0) {
+        return Err(SimError::InvalidOption(
+            "max_episode_steps must be positive".into(),
+        ));
+    }
+    if opts.camera && !(16..=512).contains(&opts.image_size) {
+        return Err(SimError::InvalidOption(format!(
+            "ManiSkill camera image size must be 16..=512 pixels, got {}",
+            opts.image_size
+        )));
+    }
+    let cfg = WorkerConfig {
+        venv: venv_from_env()?,
+        env_id: env_id.to_string(),
+        max_episode_steps: opts.max_episode_steps,
+        image_size: opts.camera.then_some(opts.image_size),
+    };
+    WorkerPool::new(cfg, n, worker_count(opts.workers, n)).map(Some)
+}
+
+/// ManiSkill envs in worker processes.
+pub struct WorkerPool {
+    cfg: WorkerConfig,
+    workers: Vec<Worker>,
+    /// `(first env, env count)` of each worker.
+    blocks: Vec<(usize, usize)>,
+    spec: EnvSpec,
+    /// Why the last reset failed, returned by the next step.
+    pending: Option<String>,
+}
+
+impl WorkerPool {
+    /// `n` envs in `w` workers (started in parallel).
+    pub fn new(cfg: WorkerConfig, n: usize, w: usize) -> Result<Self> {
+        if n == 0 || w == 0 {
+            return Err(SimError::InvalidOption(
+                "a worker pool needs at least one env and one worker".into(),
+            ));
+        }
+        let w = w.min(n);
+        let blocks: Vec<(usize, usize)> = (0..w)
+            .map(|k| (k * n / w, (k + 1) * n / w - k * n / w))
+            .collect();
+        let mut workers = Vec::with_capacity(w);
+        for &(_, count) in &blocks {
+            let mut worker = Worker::spawn(&cfg)?;
+            worker
+                .send_make(&cfg, count)
+                .map_err(|e| SimError::External(format!("starting a ManiSkill worker: {e}")))?;
+            workers.push(worker);
+        }
+        for worker in &mut workers {
+            worker.finish_make(&cfg)?;
+        }
+        let spec = workers[0].spec().clone();
+        Ok(WorkerPool {
+            cfg,
+            workers,
+            blocks,
+            spec,
+            pending: None,
+        })
+    }
+
+    /// Process ids of the workers (tests kill one).
+    pub fn worker_pids(&self) -> Vec<u32> {
+        self.workers.iter().map(|w| w.pid()).collect()
+    }
+
+    /// Number of worker processes.
+    pub fn workers(&self) -> usize {
+        self.workers.len()
+    }
+
+    /// Replaces worker `k` by a fresh one (after it died or failed a whole command).
+    fn restart(&mut self, k: usize, why: &str) -> Result<()> {
+        eprintln!("\n{why}\nrestarting ManiSkill worker {k}");
+        self.workers[k] = Worker::start(&self.cfg, self.blocks[k].1).map_err(|e| {
+            SimError::External(format!("restarting a ManiSkill worker after: {why}: {e}"))
+        })?;
+        Ok(())
+    }
+
+    /// Splits a reply blob into `count` observations.
+    fn observations(&self, blob: &[u8], count: usize) -> Result<Vec<Observation>> {
+        let state = self.spec.proprio_dim + self.spec.extero_dim;
+        let img = image_bytes(&self.spec);
+        if blob.len() != count * (state * 4 + img) {
+            return Err(SimError::External(format!(
+                "a ManiSkill worker sent {} bytes for {count} observations, expected {}",
+                blob.len(),
+                count * (state * 4 + img)
+            )));
+        }
+        let (states, images) = blob.split_at(count * state * 4);
+        (0..count)
+            .map(|j| {
+                let flat = states[j * state * 4..(j + 1) * state * 4]
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+                    .collect();
+                split_obs(&self.spec, flat, images[j * img..(j + 1) * img].to_vec())
+            })
+            .collect()
+    }
+
+    /// Resets worker `k`'s envs with `seeds` (one per env of its block).
+    fn reset_worker(&mut self, k: usize, seeds: &[u64]) -> std::result::Result<Vec<Observation>, CallError> {
+        let envs: Vec<usize> = (0..seeds.len()).collect();
+        let seeds: Vec<u64> = seeds.iter().map(|&s| maniskill_seed(s)).collect();
+        let (_, blob) = self.workers[k].call(&json!({"cmd": "reset", "envs": envs, "seeds": seeds}), &[])?;
+        self.observations(&blob, seeds.len())
+            .map_err(|e| CallError::Died(e.to_string()))
+    }
+
+    /// Resets worker `k`, restarting it once if that fails.
+    fn reset_or_restart(&mut self, k: usize, seeds: &[u64]) -> Result<Vec<Observation>> {
+        match self.reset_worker(k, seeds) {
+            Ok(obs) => Ok(obs),
+            Err(e) => {
+                self.restart(k, e.message())?;
+                self.reset_worker(k, seeds)
+                    .map_err(|e| SimError::External(format!("ManiSkill reset: {e}")))
+            }
+        }
+    }
+}
+
+/// A terminated, failed step (the env raised or its worker died).
+fn failed_step(spec: &EnvSpec) -> StepResult {
+    StepResult {
+        obs: zero_obs(spec),
+        reward: 0.0,
+        terminated: true,
+        truncated: false,
+        success: false,
+        info: StepInfo::default(),
+    }
+}
+
+impl BatchEnv for WorkerPool {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn len(&self) -> usize {
+        self.blocks.iter().map(|b| b.1).sum()
+    }
+
+    fn reset_all(&mut self, seeds: &[u64]) -> Vec<Observation> {
+        self.pending = None;
+        let mut out = Vec::with_capacity(seeds.len());
+        for k in 0..self.workers.len() {
+            let (first, count) = self.blocks[k];
+            match self.reset_or_restart(k, &seeds[first..first + count]) {
+                Ok(obs) => out.extend(obs),
+                Err(e) => {
+                    self.pending = Some(e.to_string());
+                    out.extend((0..count).map(|_| zero_obs(&self.spec)));
+                }
+            }
+        }
+        out
+    }
+
+    fn step_all(
+        &mut self,
+        actions: &[f32],
+        active: &[bool],
+        next_seeds: &[u64],
+    ) -> Result<Vec<Option<Stepped>>> {
+        if let Some(e) = self.pending.take() {
+            return Err(SimError::External(format!("reset failed earlier: {e}")));
+        }
+        let a = self.spec.action_dim;
+        if let Some(index) = actions.iter().position(|v| !v.is_finite()) {
+            return Err(SimError::NonFiniteAction { index: index % a });
+        }
+        // Send to every worker first, then read: the workers simulate in parallel.
+        let mut sent: Vec<Option<std::result::Result<Vec<usize>, CallError>>> = vec![];
+        for k in 0..self.workers.len() {
+            let (first, count) = self.blocks[k];
+            let envs: Vec<usize> = (0..count).filter(|&j| active[first + j]).collect();
+            if envs.is_empty() {
+                sent.push(None);
+                continue;
+            }
+            let seeds: Vec<u64> = envs.iter().map(|&j| maniskill_seed(next_seeds[first + j])).collect();
+            let mut blob = Vec::with_capacity(envs.len() * a * 4);
+            for &j in &envs {
+                for v in &actions[(first + j) * a..(first + j + 1) * a] {
+                    blob.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            let header = json!({"cmd": "step", "envs": envs, "next_seeds": seeds});
+            sent.push(Some(self.workers[k].send(&header, &blob).map(|_| envs)));
+        }
+        let mut out: Vec<Option<Stepped>> = (0..active.len()).map(|_| None).collect();
+        for (k, s) in sent.into_iter().enumerate() {
+            let Some(s) = s else { continue };
+            let first = self.blocks[k].0;
+            let reply = s.and_then(|envs| {
+                let r = self.workers[k].recv()?;
+                Ok((envs, r))
+            });
+            let parsed = reply.and_then(|(envs, (h, blob))| {
+                self.parse_step(&h, &blob, envs.len())
+                    .map(|st| (envs, st))
+                    .map_err(|e| CallError::Died(e.to_string()))
+            });
+            match parsed {
+                Ok((envs, stepped)) => {
+                    for (j, st) in envs.into_iter().zip(stepped) {
+                        if st.error.is_some() {
+                            count_survived();
+                        }
+                        out[first + j] = Some(st);
+                    }
+                }
+                Err(e) => {
+                    // Every env of the worker lost its episode: report each as failed and start
+                    // their next episodes on a fresh worker.
+                    let why = e.message().to_string();
+                    self.restart(k, &why)?;
+                    let count = self.blocks[k].1;
+                    let seeds: Vec<u64> = (first..first + count).map(|i| next_seeds[i]).collect();
+                    let obs = self.reset_or_restart(k, &seeds)?;
+                    for (j, next) in obs.into_iter().enumerate() {
+                        count_survived();
+                        out[first + j] = Some(Stepped {
+                            result: failed_step(&self.spec),
+                            next: Some(next),
+                            error: Some(why.clone()),
+                        });
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+impl WorkerPool {
+    /// The `step` reply of `count` envs: per env its step, then (when it ended) the next
+    /// episode's first observation.
+    fn parse_step(&self, h: &serde_json::Value, blob: &[u8], count: usize) -> Result<Vec<Stepped>> {
+        type Row = (f32, bool, bool, bool, usize, bool, bool, Option<String>);
+        let rows: Vec<Row> = serde_json::from_value(h["results"].clone()).map_err(|e| {
+            SimError::External(format!("a ManiSkill worker sent bad step results: {e}"))
+        })?;
+        if rows.len() != count {
+            return Err(SimError::External(format!(
+                "a ManiSkill worker sent {} step results for {count} envs",
+                rows.len()
+            )));
+        }
+        let n_obs = rows.iter().map(|r| 1 + r.6 as usize).sum();
+        let mut obs = self.observations(blob, n_obs)?.into_iter();
+        let mut out = Vec::with_capacity(count);
+        for (reward, terminated, truncated, success, elapsed, holding, reset, error) in rows {
+            let o = obs.next().expect("counted");
+            let next = reset.then(|| obs.next().expect("counted"));
+            out.push(Stepped {
+                result: StepResult {
+                    obs: o,
+                    reward,
+                    terminated,
+                    truncated,
+                    success,
+                    info: StepInfo {
+                        elapsed_steps: elapsed,
+                        holding,
+                        failures: vec![],
+                    },
+                },
+                next,
+                error,
+            });
+        }
+        Ok(out)
+    }
+}

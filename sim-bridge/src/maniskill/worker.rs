@@ -1,0 +1,319 @@
+//! One ManiSkill worker process: the venv's python running `python/maniskill_worker.py`,
+//! holding `count` envs, driven over its stdin/stdout with length-prefixed messages (a JSON
+//! header and one raw blob; see the Python file). No pyo3 here: the parent never starts an
+//! interpreter, and `std::process::Command` spawns with fork+exec, so nothing multithreaded is
+//! ever forked into running Python.
+//!
+//! A worker's stderr is forwarded to ours and its last lines kept, so a worker that dies (killed,
+//! segfault, Python abort) is reported with how it ended and what it printed last.
+
+use super::env::{build_spec, Layout};
+use super::python::{BRIDGE_SRC, EXPERT_SRC, TASK_EXPERTS};
+use super::venv::VenvInfo;
+use crate::error::{Result, SimError};
+use crosta_core::EnvSpec;
+use serde_json::{json, Value};
+use std::collections::VecDeque;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::sync::{Arc, Mutex};
+
+/// Source of the worker's main loop.
+const WORKER_SRC: &str = include_str!("../../python/maniskill_worker.py");
+
+/// Lines of a dead worker's stderr kept for its report.
+const STDERR_LINES: usize = 8;
+
+/// What every worker of a pool is made with.
+#[derive(Clone, Debug)]
+pub struct WorkerConfig {
+    /// The venv whose python runs the worker.
+    pub venv: VenvInfo,
+    /// ManiSkill env id (no `maniskill:` prefix).
+    pub env_id: String,
+    /// Step limit override.
+    pub max_episode_steps: Option<usize>,
+    /// Camera image side (cameras on) or None.
+    pub image_size: Option<usize>,
+}
+
+/// A running worker process.
+pub struct Worker {
+    child: Child,
+    to: ChildStdin,
+    from: BufReader<ChildStdout>,
+    stderr_tail: Arc<Mutex<VecDeque<String>>>,
+    stderr_thread: Option<std::thread::JoinHandle<()>>,
+    /// Its envs' spec (what `make` reported).
+    spec: Option<EnvSpec>,
+}
+
+/// A reply: header and blob.
+pub type Reply = (Value, Vec<u8>);
+
+/// Why a call failed: the worker raised for the whole command (it still runs), or the worker
+/// is gone (its process ended or the pipe broke).
+#[derive(Debug)]
+pub enum CallError {
+    /// Python raised; the last lines of the traceback.
+    Raised(String),
+    /// The process is gone; how it ended and its last stderr lines.
+    Died(String),
+}
+
+impl CallError {
+    /// The message, for reports.
+    pub fn message(&self) -> &str {
+        match self {
+            CallError::Raised(m) | CallError::Died(m) => m,
+        }
+    }
+}
+
+impl std::fmt::Display for CallError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.message())
+    }
+}
+
+impl Worker {
+    /// Starts a worker process (without waiting for it); `make` it next.
+    pub fn spawn(cfg: &WorkerConfig) -> Result<Worker> {
+        let dir = source_dir()?;
+        let python = cfg.venv.root.join("bin/python");
+        let vulkan = cfg
+            .venv
+            .vulkan_dir
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default();
+        let args = [
+            dir.join("maniskill_worker.py").into_os_string(),
+            dir.into_os_string(),
+            cfg.venv.site_packages.clone().into_os_string(),
+            vulkan.into(),
+        ];
+        let mut cmd = if cfg.image_size.is_some() && !super::render::render_active() {
+            let prefix = super::render::render_prefix(&cfg.venv.root);
+            super::render::CpuRender::locate(&prefix)?.command(&python, args)
+        } else {
+            let mut c = Command::new(&python);
+            c.args(args);
+            c
+        };
+        let mut child = cmd
+            .env("OMP_NUM_THREADS", "1")
+            .env("PYTHONUNBUFFERED", "1")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .map_err(|e| {
+                SimError::External(format!(
+                    "starting a ManiSkill worker ({}): {e}",
+                    python.display()
+                ))
+            })?;
+        let to = child.stdin.take().expect("piped stdin");
+        let from = BufReader::new(child.stdout.take().expect("piped stdout"));
+        let err = child.stderr.take().expect("piped stderr");
+        let stderr_tail = Arc::new(Mutex::new(VecDeque::new()));
+        let tail = Arc::clone(&stderr_tail);
+        let stderr_thread = std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(|l| l.ok()) {
+                eprintln!("{line}");
+                let mut t = tail.lock().unwrap_or_else(|p| p.into_inner());
+                if !line.trim().is_empty() {
+                    t.push_back(line);
+                }
+                if t.len() > STDERR_LINES {
+                    t.pop_front();
+                }
+            }
+        });
+        Ok(Worker {
+            child,
+            to,
+            from,
+            stderr_tail,
+            stderr_thread: Some(stderr_thread),
+            spec: None,
+        })
+    }
+
+    /// Sends the `make` command for `count` envs (answer with [`Worker::finish_make`]).
+    pub fn send_make(&mut self, cfg: &WorkerConfig, count: usize) -> std::result::Result<(), CallError> {
+        let header = json!({
+            "cmd": "make",
+            "env_id": cfg.env_id,
+            "control_mode": super::CONTROL_MODE,
+            "max_episode_steps": cfg.max_episode_steps,
+            "image_size": cfg.image_size,
+            "count": count,
+        });
+        self.send(&header, &[])
+    }
+
+    /// Reads the `make` reply and records the envs' spec.
+    pub fn finish_make(&mut self, cfg: &WorkerConfig) -> Result<()> {
+        let ctx = |e: String| {
+            SimError::External(format!(
+                "creating ManiSkill env `{}` in a worker: {e}",
+                cfg.env_id
+            ))
+        };
+        let (h, _) = self.recv().map_err(|e| ctx(e.to_string()))?;
+        let field = |k: &str| h.get(k).cloned().unwrap_or(Value::Null);
+        let parse = || -> serde_json::Result<_> {
+            let hz: f32 = serde_json::from_value(field("control_hz"))?;
+            let steps: usize = serde_json::from_value(field("max_episode_steps"))?;
+            let a: usize = serde_json::from_value(field("action_dim"))?;
+            let p: Layout = serde_json::from_value(field("proprio_layout"))?;
+            let e: Layout = serde_json::from_value(field("extero_layout"))?;
+            let c: Vec<(String, usize, usize)> = serde_json::from_value(field("cameras"))?;
+            Ok((hz, steps, a, p, e, c))
+        };
+        let (hz, steps, a, p, e, c) = parse().map_err(|e| ctx(format!("bad reply: {e}")))?;
+        self.spec = Some(build_spec(
+            &cfg.env_id,
+            cfg.image_size,
+            (hz, steps, a),
+            &p,
+            &e,
+            c,
+        )?);
+        Ok(())
+    }
+
+    /// Its envs' spec (after `finish_make`).
+    pub fn spec(&self) -> &EnvSpec {
+        self.spec.as_ref().expect("the worker's envs were made")
+    }
+
+    /// Starts a worker with `count` envs and waits until they exist.
+    pub fn start(cfg: &WorkerConfig, count: usize) -> Result<Worker> {
+        let mut w = Worker::spawn(cfg)?;
+        w.send_make(cfg, count)
+            .map_err(|e| SimError::External(format!("starting a ManiSkill worker: {e}")))?;
+        w.finish_make(cfg)?;
+        Ok(w)
+    }
+
+    /// The worker's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Sends one message.
+    pub fn send(&mut self, header: &Value, blob: &[u8]) -> std::result::Result<(), CallError> {
+        let h = header.to_string();
+        let mut msg = Vec::with_capacity(8 + h.len() + blob.len());
+        msg.extend_from_slice(&(h.len() as u32).to_le_bytes());
+        msg.extend_from_slice(&(blob.len() as u32).to_le_bytes());
+        msg.extend_from_slice(h.as_bytes());
+        msg.extend_from_slice(blob);
+        let sent = self.to.write_all(&msg).and_then(|_| self.to.flush());
+        sent.map_err(|_| self.died())
+    }
+
+    /// Reads one reply; a header with `error` is [`CallError::Raised`].
+    pub fn recv(&mut self) -> std::result::Result<Reply, CallError> {
+        let mut head = [0u8; 8];
+        if self.from.read_exact(&mut head).is_err() {
+            return Err(self.died());
+        }
+        let hlen = u32::from_le_bytes(head[..4].try_into().expect("4 bytes")) as usize;
+        let blen = u32::from_le_bytes(head[4..].try_into().expect("4 bytes")) as usize;
+        let mut h = vec![0u8; hlen];
+        let mut blob = vec![0u8; blen];
+        if self.from.read_exact(&mut h).is_err() || self.from.read_exact(&mut blob).is_err() {
+            return Err(self.died());
+        }
+        let header: Value = serde_json::from_slice(&h)
+            .map_err(|e| CallError::Died(format!("ManiSkill worker sent a bad header: {e}")))?;
+        if let Some(e) = header.get("error").and_then(|e| e.as_str()) {
+            return Err(CallError::Raised(format!("Python raised:\n{e}")));
+        }
+        Ok((header, blob))
+    }
+
+    /// `send` then `recv`.
+    pub fn call(&mut self, header: &Value, blob: &[u8]) -> std::result::Result<Reply, CallError> {
+        self.send(header, blob)?;
+        self.recv()
+    }
+
+    /// The worker is gone: waits for it and reports how it ended with its last stderr lines.
+    fn died(&mut self) -> CallError {
+        let _ = self.child.kill();
+        let status = self.child.wait();
+        if let Some(t) = self.stderr_thread.take() {
+            let _ = t.join();
+        }
+        let how = match status {
+            Ok(s) => {
+                use std::os::unix::process::ExitStatusExt;
+                match (s.code(), s.signal()) {
+                    (_, Some(sig)) => format!("killed by signal {sig}"),
+                    (Some(c), _) => format!("exited with status {c}"),
+                    _ => "ended".to_string(),
+                }
+            }
+            Err(e) => format!("could not be waited for ({e})"),
+        };
+        let tail = self.stderr_tail.lock().unwrap_or_else(|p| p.into_inner());
+        let mut msg = format!("ManiSkill worker (pid {}) died: {how}", self.child.id());
+        if !tail.is_empty() {
+            msg.push_str("; its last stderr lines:\n");
+            msg.push_str(&tail.iter().cloned().collect::<Vec<_>>().join("\n"));
+        }
+        CallError::Died(msg)
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        // Its envs hold nothing worth a clean close; a killed worker frees them at once.
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The directory holding the worker's Python sources (written once per binary: its name has a
+/// hash of the sources, files are written to temporary names and renamed into place).
+fn source_dir() -> Result<PathBuf> {
+    let mut files: Vec<(String, &str)> = vec![
+        ("maniskill_worker.py".into(), WORKER_SRC),
+        ("maniskill_bridge.py".into(), BRIDGE_SRC),
+        ("maniskill_expert.py".into(), EXPERT_SRC),
+    ];
+    for (_, file, src) in TASK_EXPERTS {
+        files.push((file.to_string_lossy().into_owned(), src));
+    }
+    use std::hash::{Hash, Hasher};
+    let mut hash = std::collections::hash_map::DefaultHasher::new();
+    files.hash(&mut hash);
+    let user = std::env::var("USER").unwrap_or_else(|_| "user".into());
+    let dir = std::env::temp_dir().join(format!(
+        "crosta-maniskill-worker-{user}-{:016x}",
+        hash.finish()
+    ));
+    let io = |p: &Path, e: std::io::Error| {
+        SimError::External(format!(
+            "writing the ManiSkill worker sources to {}: {e}",
+            p.display()
+        ))
+    };
+    std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
+    for (name, src) in &files {
+        let path = dir.join(name);
+        if std::fs::read_to_string(&path).is_ok_and(|s| s == *src) {
+            continue;
+        }
+        let tmp = dir.join(format!(".{name}.{}", std::process::id()));
+        std::fs::write(&tmp, src).map_err(|e| io(&tmp, e))?;
+        std::fs::rename(&tmp, &path).map_err(|e| io(&path, e))?;
+    }
+    Ok(dir)
+}

@@ -1,0 +1,189 @@
+//! Real-ManiSkill tests of the worker processes (skip without the venv): vector stepping in
+//! workers equals in-process stepping, a killed worker is survived, collections do not depend
+//! on the worker count.
+
+use super::make_worker_pool;
+use crate::collect_dataset::{collect_to_dataset, CollectOptions};
+use crate::perturb::PerturbConfig;
+use crate::registry::EnvOptions;
+use crate::rng::SplitMix64;
+use crate::vec_env::VecEnv;
+
+fn venv_or_skip(test: &str) -> bool {
+    match super::venv_from_env() {
+        Ok(_) => true,
+        Err(e) => {
+            eprintln!("{test}: skipped ({e})");
+            false
+        }
+    }
+}
+
+fn opts(workers: usize, max_steps: usize) -> EnvOptions {
+    EnvOptions {
+        max_episode_steps: Some(max_steps),
+        workers: Some(workers),
+        ..EnvOptions::default()
+    }
+}
+
+/// Steps `v` `steps` times with seeded random actions: every observation and finished episode.
+fn rollout(v: &mut VecEnv, steps: usize) -> (Vec<Vec<f32>>, Vec<(usize, u64, usize)>) {
+    let mut rng = SplitMix64::new(5);
+    let n = v.len() * v.spec().action_dim;
+    let first = v.reset();
+    let mut seen = vec![[first.proprio, first.extero].concat()];
+    let mut finished = vec![];
+    for _ in 0..steps {
+        let a: Vec<f32> = (0..n).map(|_| rng.range(-1.0, 1.0)).collect();
+        let r = v.step(&a).unwrap();
+        seen.push([r.obs.proprio, r.obs.extero].concat());
+        finished.extend(r.finished.iter().map(|e| (e.env, e.seed, e.len)));
+    }
+    (seen, finished)
+}
+
+#[test]
+fn maniskill_workers_step_like_in_process_envs() {
+    if !venv_or_skip("maniskill_workers_step_like_in_process_envs") {
+        return;
+    }
+    // 3 envs: 2 workers hold blocks of 1 and 2; episodes of 6 steps, so auto-resets happen.
+    let id = "maniskill:StackCube-v1";
+    let mut local = VecEnv::make(id, &opts(0, 6), 3, 100).unwrap();
+    let mut pooled = VecEnv::make(id, &opts(2, 6), 3, 100).unwrap();
+    assert_eq!(local.spec(), pooled.spec());
+    let (a, fa) = rollout(&mut local, 14);
+    let (b, fb) = rollout(&mut pooled, 14);
+    assert_eq!(fa, fb, "the same episodes end at the same steps");
+    assert_eq!(fa.len(), 6, "two episodes per env ended");
+    for (t, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert_eq!(x, y, "batch observation {t}: workers and in-process differ");
+    }
+}
+
+#[test]
+fn maniskill_killed_worker_fails_its_episodes_and_the_run_continues() {
+    if !venv_or_skip("maniskill_killed_worker_fails_its_episodes_and_the_run_continues") {
+        return;
+    }
+    let pool = make_worker_pool("maniskill:StackCube-v1", &opts(2, 8), 2)
+        .unwrap()
+        .expect("a ManiSkill task gets a pool");
+    let pids = pool.worker_pids();
+    assert_eq!(pids.len(), 2);
+    let mut v = VecEnv::from_batch(Box::new(pool), 7);
+    let a = vec![0.0; 2 * v.spec().action_dim];
+    for _ in 0..3 {
+        assert!(v.step(&a).unwrap().finished.is_empty());
+    }
+    let killed = std::process::Command::new("kill")
+        .args(["-9", &pids[0].to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let r = v.step(&a).unwrap();
+    assert_eq!(r.finished.len(), 1, "{:?}", r.finished);
+    let failed = &r.finished[0];
+    assert_eq!((failed.env, failed.seed, failed.success), (0, 7, false));
+    let msg = failed.error.as_deref().expect("the failure says why");
+    assert!(msg.contains("killed by signal 9"), "{msg}");
+    assert!(r.obs.episode_start[0] && !r.obs.episode_start[1]);
+    // The run goes on: env 0 starts its next seed on the restarted worker, env 1 is untouched
+    // and ends its 8-step episode normally.
+    let mut ended = vec![];
+    for _ in 0..8 {
+        ended.extend(v.step(&a).unwrap().finished);
+    }
+    let env1 = ended.iter().find(|e| e.env == 1).expect("env 1 finished");
+    assert_eq!((env1.seed, env1.len, env1.error.clone()), (8, 8, None));
+    let env0 = ended.iter().find(|e| e.env == 0).expect("env 0 finished again");
+    assert_eq!((env0.seed, env0.len, env0.error.clone()), (9, 8, None));
+}
+
+#[test]
+fn maniskill_collection_is_the_same_for_any_worker_count() {
+    if !venv_or_skip("maniskill_collection_is_the_same_for_any_worker_count") {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let collect = |threads: usize| {
+        let dir = tmp.path().join(format!("w{threads}"));
+        let o = CollectOptions {
+            episodes: 3,
+            seed: 21,
+            perturb: PerturbConfig {
+                prob: 1.0,
+                len_range: (15, 25),
+                ..PerturbConfig::default()
+            },
+            episodes_per_shard: 2,
+            threads,
+            max_episode_steps: Some(90),
+            ..CollectOptions::default()
+        };
+        let stats = collect_to_dataset("maniskill:StackCube-v1", &o, &dir, &mut |_, _| {}).unwrap();
+        (dir, stats)
+    };
+    // In-process, one worker, two workers: the same files, byte for byte.
+    let (d0, s0) = collect(0);
+    let (d1, s1) = collect(1);
+    let (d2, s2) = collect(2);
+    assert_eq!(s0, s1);
+    assert_eq!(s1, s2);
+    assert_eq!(s2.episodes, 3);
+    let mut names: Vec<_> = std::fs::read_dir(&d0)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    names.sort();
+    assert!(names.len() >= 3, "{names:?}");
+    for name in names {
+        let f0 = std::fs::read(d0.join(&name)).unwrap();
+        for d in [&d1, &d2] {
+            assert!(
+                f0 == std::fs::read(d.join(&name)).unwrap(),
+                "{} differs from the in-process collection's",
+                d.join(&name).display()
+            );
+        }
+    }
+}
+
+#[test]
+fn maniskill_collection_worker_killed_mid_episode_is_restarted_and_the_episode_redone() {
+    use super::collect::{collect_episode_on, ExpertEnv};
+    use super::collect_workers::RemoteExpertEnv;
+    use super::worker::WorkerConfig;
+    if !venv_or_skip("maniskill_collection_worker_killed_mid_episode_is_restarted_and_the_episode_redone") {
+        return;
+    }
+    let cfg = WorkerConfig {
+        venv: super::venv_from_env().unwrap(),
+        env_id: "StackCube-v1".into(),
+        max_episode_steps: Some(40),
+        image_size: None,
+    };
+    let perturb = PerturbConfig::default();
+    let mut envs = RemoteExpertEnv::start_many(&cfg, 2).unwrap();
+    let mut other = envs.pop().unwrap();
+    let mut env = envs.pop().unwrap();
+    let clean = collect_episode_on(&mut other, &perturb, 4).unwrap();
+    env.reset(4).unwrap();
+    let (a, _) = env.act(None).unwrap();
+    env.step(&a).unwrap();
+    let killed = std::process::Command::new("kill")
+        .args(["-9", &env.pid().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let err = env.step(&a).unwrap_err().to_string();
+    assert!(err.contains("killed by signal 9"), "{err}");
+    let old = env.pid();
+    env.restart().unwrap();
+    assert_ne!(env.pid(), old);
+    let redone = collect_episode_on(&mut env, &perturb, 4).unwrap();
+    assert_eq!(redone.len, clean.len);
+    assert_eq!(redone.actions, clean.actions, "the redone episode is the seed's episode");
+    assert_eq!(redone.extero, clean.extero);
+}
