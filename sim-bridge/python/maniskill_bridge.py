@@ -172,9 +172,12 @@ class Bridge:
             return None
         return np.ascontiguousarray(np.concatenate([self._rgb(obs, n).reshape(-1) for n in self.camera_names]))
 
-    def reset(self, seed):
-        """(state float32 array, images uint8 array or None)."""
-        obs, _ = self.env.reset(seed=int(seed))
+    def reset(self, seed, fresh_scene=False):
+        """(state float32 array, images uint8 array or None). With `fresh_scene` the scene is
+        rebuilt first (ManiSkill's `reconfigure`), so the episode does not depend on what the
+        env simulated before (PhysX carries contact state across resets)."""
+        options = {"reconfigure": True} if fresh_scene else None
+        obs, _ = self.env.reset(seed=int(seed), options=options)
         return self.flatten(obs), self.images(obs)
 
     def step(self, action_bytes):

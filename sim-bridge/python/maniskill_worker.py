@@ -121,11 +121,15 @@ class Worker:
         return blob
 
     def reset(self, h):
-        """Resets envs `envs` with `seeds`; blob = their states, then their images."""
+        """Resets envs `envs` with `seeds` (with `fresh_scene`: the scene rebuilt first, and
+        the expert with it); blob = their states, then their images."""
         states, images = [], []
+        fresh = bool(h.get("fresh_scene"))
         for i, s in zip(h["envs"], h["seeds"]):
-            st, im = self.envs[i].reset(int(s))
+            st, im = self.envs[i].reset(int(s), fresh)
             if i in self.experts:
+                if fresh:
+                    self.experts[i] = self.expert_mod.make_expert(self.envs[i])
                 self.experts[i].reset()
             states.append(st)
             images.append(im)

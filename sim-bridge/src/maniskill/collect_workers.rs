@@ -99,7 +99,10 @@ impl ExpertEnv for RemoteExpertEnv {
     }
 
     fn reset(&mut self, seed: u64) -> Result<Observation> {
-        let header = json!({"cmd": "reset", "envs": [0], "seeds": [maniskill_seed(seed)]});
+        // A fresh scene per episode: PhysX carries contact state across resets, so without it
+        // an episode would depend on which episodes its worker ran before (docs §10).
+        let header = json!({"cmd": "reset", "envs": [0], "seeds": [maniskill_seed(seed)],
+                            "fresh_scene": true});
         let (_, blob) = self.worker.call(&header, &[]).map_err(external)?;
         self.observation(blob)
     }
@@ -166,8 +169,8 @@ pub fn collect_with_workers(
         max_episode_steps: Some(steps),
         image_size: opts.camera.then_some(opts.image_size),
     };
-    let workers = opts.threads.clamp(1, opts.episodes.max(1));
-    let envs = RemoteExpertEnv::start_many(&cfg, workers)?;
+    // One worker tells the spec the writer checks; the others start once episodes remain.
+    let mut envs = RemoteExpertEnv::start_many(&cfg, 1)?;
     let spec = envs[0].spec().clone();
     let full_id = format!("{}{env_id}", super::TASK_PREFIX);
     let opts_stored = CollectOptions {
@@ -177,6 +180,10 @@ pub fn collect_with_workers(
     let mut writer = open_writer(&full_id, expert_name, &spec, &opts_stored, out_dir)?;
     let start = writer.next_episode();
     progress(start.min(opts.episodes), opts.episodes);
+    let workers = opts.threads.clamp(1, opts.episodes.saturating_sub(start).max(1));
+    if start < opts.episodes && workers > 1 {
+        envs.extend(RemoteExpertEnv::start_many(&cfg, workers - 1)?);
+    }
     let started: Mutex<Vec<Option<RemoteExpertEnv>>> =
         Mutex::new(envs.into_iter().map(Some).collect());
     let make = |w: usize| -> BridgeResult<EpisodeCollector<'_>> {

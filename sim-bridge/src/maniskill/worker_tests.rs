@@ -125,12 +125,15 @@ fn maniskill_collection_is_the_same_for_any_worker_count() {
         let stats = collect_to_dataset("maniskill:StackCube-v1", &o, &dir, &mut |_, _| {}).unwrap();
         (dir, stats)
     };
-    // In-process, one worker, two workers: the same files, byte for byte.
-    let (d0, s0) = collect(0);
-    let (d1, s1) = collect(1);
+    // One worker, two workers: the same files, byte for byte (workers rebuild the scene at
+    // every episode, so an episode depends on its seed only; in-process collection does not,
+    // and its datasets differ from these after the first perturbed contact, docs §10).
+    let (d0, s0) = collect(1);
     let (d2, s2) = collect(2);
-    assert_eq!(s0, s1);
-    assert_eq!(s1, s2);
+    let d1 = tmp.path().join("w3");
+    let o3 = collect(3);
+    assert_eq!(s0, s2);
+    assert_eq!(s0, o3.1);
     assert_eq!(s2.episodes, 3);
     let mut names: Vec<_> = std::fs::read_dir(&d0)
         .unwrap()
@@ -143,7 +146,7 @@ fn maniskill_collection_is_the_same_for_any_worker_count() {
         for d in [&d1, &d2] {
             assert!(
                 f0 == std::fs::read(d.join(&name)).unwrap(),
-                "{} differs from the in-process collection's",
+                "{} differs from the one-worker collection's",
                 d.join(&name).display()
             );
         }
