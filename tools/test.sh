@@ -18,6 +18,9 @@ if [ "${CROSTA_SKIP_VENV_SETUP:-0}" != "1" ]; then
 fi
 cargo test --workspace
 if [ -x "$VENV/bin/python" ]; then
+  # The real-ManiSkill tests, worker processes included (sim-bridge/src/maniskill/worker_tests.rs:
+  # vector stepping and collection over 2 workers, a worker killed with kill -9 mid-run survived
+  # (its episode reported failed / redone), byte-identical datasets for 1, 2 and 3 workers).
   cargo test -p crosta-sim --features maniskill maniskill
 else
   echo "test.sh: no ManiSkill venv at $VENV; skipped the ManiSkill tests" >&2

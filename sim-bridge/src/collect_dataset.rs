@@ -149,7 +149,9 @@ pub fn collect_to_dataset(
     let mut writer = open_writer(env_id, expert, &spec, opts, out_dir)?;
     let start = writer.next_episode();
     progress(start.min(opts.episodes), opts.episodes);
-    let workers = opts.threads.clamp(1, opts.episodes.saturating_sub(start).max(1));
+    let workers = opts
+        .threads
+        .clamp(1, opts.episodes.saturating_sub(start).max(1));
     let make = |_worker: usize| -> BridgeResult<EpisodeCollector<'_>> {
         let (mut env, mut exp) = (make_env(env_id, &env_opts)?, make_expert(env_id)?);
         Ok(Box::new(move |i: usize| {

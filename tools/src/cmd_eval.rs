@@ -151,7 +151,12 @@ pub fn run(a: Args) -> Result<()> {
         );
         for e in errors {
             let msg = e.error.as_deref().unwrap_or_default();
-            println!("  seed {} env seed {}: {}", e.eval_seed, e.env_seed, msg.replace('\n', "\n    "));
+            println!(
+                "  seed {} env seed {}: {}",
+                e.eval_seed,
+                e.env_seed,
+                msg.replace('\n', "\n    ")
+            );
         }
     }
     if let Some(path) = &a.json {

@@ -153,7 +153,9 @@ pub(super) fn window_args(window: Option<&PerturbWindow>) -> (f32, f32, f32, &'s
 
 impl ExpertFlags {
     /// Flags from the Python expert's `(holding, near_object, near_goal, failure code)`.
-    pub(super) fn from_python((holding, near_object, near_goal, code): (bool, bool, bool, i64)) -> Self {
+    pub(super) fn from_python(
+        (holding, near_object, near_goal, code): (bool, bool, bool, i64),
+    ) -> Self {
         let failure = match code {
             1 => Some(FailureKind::MissedGrasp),
             2 => Some(FailureKind::Collision),
@@ -402,7 +404,9 @@ pub fn collect_to_dataset(
         .max_episode_steps
         .unwrap_or_else(|| default_collect_steps(env_id));
     if opts.threads > 0 {
-        return super::collect_workers::collect_with_workers(env_id, opts, steps, out_dir, progress);
+        return super::collect_workers::collect_with_workers(
+            env_id, opts, steps, out_dir, progress,
+        );
     }
     let mut env = if opts.camera {
         ManiSkillEnv::with_cameras(env_id, Some(steps), opts.image_size)?

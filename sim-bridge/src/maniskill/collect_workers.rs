@@ -9,13 +9,13 @@
 //! collection with an error naming the episode and the traceback's (or the dead worker's
 //! stderr's) last lines. Episodes before it are written, so `--resume` continues there.
 
-use super::collect::{
-    collect_episode_on, expert_id, window_args, ExpertEnv, ExpertFlags,
-};
+use super::collect::{collect_episode_on, expert_id, window_args, ExpertEnv, ExpertFlags};
 use super::env::{image_bytes, maniskill_seed, split_obs};
 use super::venv::venv_from_env;
 use super::worker::{CallError, Worker, WorkerConfig};
-use crate::collect_dataset::{collect_parallel, episode_to_record, open_writer, CollectOptions, EpisodeCollector};
+use crate::collect_dataset::{
+    collect_parallel, episode_to_record, open_writer, CollectOptions, EpisodeCollector,
+};
 use crate::env::{Observation, StepInfo, StepResult};
 use crate::error::{Result, SimError};
 use crate::perturb::PerturbWindow;
@@ -136,7 +136,9 @@ impl ExpertEnv for RemoteExpertEnv {
             return Err(SimError::External("a worker sent no step result".into()));
         };
         if let Some(e) = error {
-            return Err(SimError::External(format!("ManiSkill step: Python raised:\n{e}")));
+            return Err(SimError::External(format!(
+                "ManiSkill step: Python raised:\n{e}"
+            )));
         }
         Ok(StepResult {
             obs: self.observation(out)?,
@@ -180,7 +182,9 @@ pub fn collect_with_workers(
     let mut writer = open_writer(&full_id, expert_name, &spec, &opts_stored, out_dir)?;
     let start = writer.next_episode();
     progress(start.min(opts.episodes), opts.episodes);
-    let workers = opts.threads.clamp(1, opts.episodes.saturating_sub(start).max(1));
+    let workers = opts
+        .threads
+        .clamp(1, opts.episodes.saturating_sub(start).max(1));
     if start < opts.episodes && workers > 1 {
         envs.extend(RemoteExpertEnv::start_many(&cfg, workers - 1)?);
     }

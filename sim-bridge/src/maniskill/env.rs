@@ -279,7 +279,11 @@ impl ManiSkillEnv {
 
 /// Splits `[proprio..., extero...]` by the spec's dimensions and the concatenated camera
 /// images by the spec's cameras.
-pub(super) fn split_obs(spec: &EnvSpec, mut flat: Vec<f32>, images: Vec<u8>) -> Result<Observation> {
+pub(super) fn split_obs(
+    spec: &EnvSpec,
+    mut flat: Vec<f32>,
+    images: Vec<u8>,
+) -> Result<Observation> {
     let (p, e) = (spec.proprio_dim, spec.extero_dim);
     if flat.len() != p + e {
         return Err(SimError::External(format!(

@@ -8,7 +8,7 @@
 //! whole command is restarted and every env it held reports its episode as failed with how the
 //! worker ended and its last stderr lines. Only a worker that cannot be restarted is an error.
 
-use super::env::{image_bytes, maniskill_seed, split_obs, zero_obs, count_survived};
+use super::env::{count_survived, image_bytes, maniskill_seed, split_obs, zero_obs};
 use super::venv::venv_from_env;
 use super::worker::{CallError, Worker, WorkerConfig};
 use crate::batch_env::{worker_count, BatchEnv, Stepped};
@@ -134,10 +134,15 @@ impl WorkerPool {
     }
 
     /// Resets worker `k`'s envs with `seeds` (one per env of its block).
-    fn reset_worker(&mut self, k: usize, seeds: &[u64]) -> std::result::Result<Vec<Observation>, CallError> {
+    fn reset_worker(
+        &mut self,
+        k: usize,
+        seeds: &[u64],
+    ) -> std::result::Result<Vec<Observation>, CallError> {
         let envs: Vec<usize> = (0..seeds.len()).collect();
         let seeds: Vec<u64> = seeds.iter().map(|&s| maniskill_seed(s)).collect();
-        let (_, blob) = self.workers[k].call(&json!({"cmd": "reset", "envs": envs, "seeds": seeds}), &[])?;
+        let (_, blob) =
+            self.workers[k].call(&json!({"cmd": "reset", "envs": envs, "seeds": seeds}), &[])?;
         self.observations(&blob, seeds.len())
             .map_err(|e| CallError::Died(e.to_string()))
     }
@@ -214,7 +219,10 @@ impl BatchEnv for WorkerPool {
                 sent.push(None);
                 continue;
             }
-            let seeds: Vec<u64> = envs.iter().map(|&j| maniskill_seed(next_seeds[first + j])).collect();
+            let seeds: Vec<u64> = envs
+                .iter()
+                .map(|&j| maniskill_seed(next_seeds[first + j]))
+                .collect();
             let mut blob = Vec::with_capacity(envs.len() * a * 4);
             for &j in &envs {
                 for v in &actions[(first + j) * a..(first + j + 1) * a] {

@@ -143,7 +143,11 @@ impl Worker {
     }
 
     /// Sends the `make` command for `count` envs (answer with [`Worker::finish_make`]).
-    pub fn send_make(&mut self, cfg: &WorkerConfig, count: usize) -> std::result::Result<(), CallError> {
+    pub fn send_make(
+        &mut self,
+        cfg: &WorkerConfig,
+        count: usize,
+    ) -> std::result::Result<(), CallError> {
         let header = json!({
             "cmd": "make",
             "env_id": cfg.env_id,

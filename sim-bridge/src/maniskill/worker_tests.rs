@@ -97,7 +97,10 @@ fn maniskill_killed_worker_fails_its_episodes_and_the_run_continues() {
     }
     let env1 = ended.iter().find(|e| e.env == 1).expect("env 1 finished");
     assert_eq!((env1.seed, env1.len, env1.error.clone()), (8, 8, None));
-    let env0 = ended.iter().find(|e| e.env == 0).expect("env 0 finished again");
+    let env0 = ended
+        .iter()
+        .find(|e| e.env == 0)
+        .expect("env 0 finished again");
     assert_eq!((env0.seed, env0.len, env0.error.clone()), (9, 8, None));
 }
 
@@ -158,7 +161,9 @@ fn maniskill_collection_worker_killed_mid_episode_is_restarted_and_the_episode_r
     use super::collect::{collect_episode_on, ExpertEnv};
     use super::collect_workers::RemoteExpertEnv;
     use super::worker::WorkerConfig;
-    if !venv_or_skip("maniskill_collection_worker_killed_mid_episode_is_restarted_and_the_episode_redone") {
+    if !venv_or_skip(
+        "maniskill_collection_worker_killed_mid_episode_is_restarted_and_the_episode_redone",
+    ) {
         return;
     }
     let cfg = WorkerConfig {
@@ -187,6 +192,9 @@ fn maniskill_collection_worker_killed_mid_episode_is_restarted_and_the_episode_r
     assert_ne!(env.pid(), old);
     let redone = collect_episode_on(&mut env, &perturb, 4).unwrap();
     assert_eq!(redone.len, clean.len);
-    assert_eq!(redone.actions, clean.actions, "the redone episode is the seed's episode");
+    assert_eq!(
+        redone.actions, clean.actions,
+        "the redone episode is the seed's episode"
+    );
     assert_eq!(redone.extero, clean.extero);
 }
