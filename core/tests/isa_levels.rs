@@ -214,3 +214,68 @@ fn attention_matches_oracle_at_every_level() {
         }
     });
 }
+
+#[test]
+fn attention_step_kernels_match_oracle_at_every_level() {
+    use crosta_core::cpu::hooks::{attention_gemm_segs, attention_softmax_scaled};
+    each_level(|isa| {
+        // (m, n, p1, p2): the step's shapes (8 rows, 16 or 64 columns, lag windows) and
+        // every column tail of the 8- and 16-lane tiles.
+        for &(m, n, p1, p2) in &[
+            (8, 64, 176, 16),
+            (8, 16, 64, 0),
+            (1, 1, 1, 0),
+            (3, 17, 5, 7),
+            (13, 33, 9, 1),
+            (7, 9, 4, 2),
+            (6, 8, 3, 3),
+            (9, 300, 4, 2),
+        ] {
+            let (lda1, ldb1, ldo) = (p1 + 3, n + 5, n + 2);
+            let seed = (m * 100 + n) as u64;
+            let a1 = rand(&[m * lda1], seed);
+            let b1 = rand(&[p1.max(1) * ldb1], seed + 1);
+            let a2 = rand(&[m * p2.max(1)], seed + 2);
+            let b2 = rand(&[p2.max(1) * n], seed + 3);
+            let mut out = rand(&[m * ldo], seed + 4).data().to_vec();
+            let mut want: Vec<f64> = out.iter().map(|&v| v as f64).collect();
+            let (a1, b1, a2, b2) = (a1.data(), b1.data(), a2.data(), b2.data());
+            for i in 0..m {
+                for c in 0..n {
+                    let s1: f64 = (0..p1)
+                        .map(|l| a1[i * lda1 + l] as f64 * b1[l * ldb1 + c] as f64)
+                        .sum();
+                    let s2: f64 = (0..p2)
+                        .map(|l| a2[i * p2 + l] as f64 * b2[l * n + c] as f64)
+                        .sum();
+                    want[i * ldo + c] += s1 + s2;
+                }
+            }
+            attention_gemm_segs(
+                &mut out,
+                ldo,
+                m,
+                n,
+                &[(a1, lda1, b1, ldb1, p1), (a2, p2, b2, n, p2)],
+            );
+            assert_close(&out, &want, 1e-5, &format!("{isa} gemm_segs {m}x{n}"));
+        }
+        for &(rows, cols) in &[(1, 1), (8, 16), (3, 7), (2, 37), (8, 256)] {
+            let ld = cols + 1;
+            let x0 = rand(&[rows * ld], (rows * cols) as u64).map(|v| 30.0 * v);
+            let mut x = x0.data().to_vec();
+            let mut want: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+            for r in 0..rows {
+                let row = &mut want[r * ld..r * ld + cols];
+                let mx = row.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = row.iter().map(|v| ((v - mx) * 0.7).exp()).collect();
+                let s: f64 = e.iter().sum();
+                for (o, v) in row.iter_mut().zip(e) {
+                    *o = v / s;
+                }
+            }
+            attention_softmax_scaled(&mut x, rows, cols, ld, 0.7);
+            assert_close(&x, &want, 1e-5, &format!("{isa} softmax {rows}x{cols}"));
+        }
+    });
+}

@@ -1,10 +1,14 @@
-//! AVX-512 microkernels for the tiny per-head products of attention step mode (M ≈ 8 rows):
-//! register-tiled 8×32 FMA GEMM over a segmented inner dimension, vectorized exp / softmax.
+//! SIMD microkernels for the tiny per-head products of attention step mode (M ≈ 8 rows):
+//! register-tiled FMA GEMM over a segmented inner dimension (AVX-512: 8×32 tiles; AVX2 + FMA:
+//! up to 6×16 tiles), vectorized exp / softmax.
 //!
 //! The lag term of STA (docs/sta.md §5, paper eq. 2), Σ_j A_{t−j} E_j, is one
 //! `[M, (k+1)N] × [(k+1)N, ds]` product here: the caller lays the A ring out as `[M][slot][N]`
 //! and passes a contiguous window of the (reversed, doubled) lag embeddings as the B operand.
-//! Every entry point has a scalar fallback used when the CPU lacks AVX-512F.
+//! Every entry point dispatches on the active level (`crate::cpu::vector_isa`, so the
+//! `CROSTA_ISA` cap applies) and has a scalar fallback.
+
+use crate::cpu::Isa;
 
 /// One segment of the inner dimension: `out += a[m×p] (row stride lda) · b[p×n] (row stride ldb)`.
 #[derive(Clone, Copy)]
@@ -37,10 +41,12 @@ pub(crate) fn gemm_segs(out: &mut [f32], ldo: usize, m: usize, n: usize, segs: &
         );
     }
     #[cfg(target_arch = "x86_64")]
-    if super::kernels::has_avx512() {
-        // SAFETY: AVX-512F detected; all accesses are within the lengths asserted above.
-        unsafe { avx::gemm_segs(out, ldo, m, n, segs) };
-        return;
+    match crate::cpu::vector_isa() {
+        // SAFETY: the level is available on this CPU; all accesses are within the lengths
+        // asserted above.
+        Isa::Avx512 => return unsafe { avx::gemm_segs(out, ldo, m, n, segs) },
+        Isa::Avx2 => return unsafe { avx2::gemm_segs(out, ldo, m, n, segs) },
+        _ => {}
     }
     for s in segs {
         for i in 0..m {
@@ -85,12 +91,13 @@ pub(crate) fn transpose(dst: &mut [f32], src: &[f32], r: usize, c: usize) {
 
 /// Row-wise softmax of `scale · x` for `x` `[rows, cols]` with row stride `ld`, in place.
 pub(crate) fn softmax_scaled(x: &mut [f32], rows: usize, cols: usize, ld: usize, scale: f32) {
+    assert!(rows == 0 || x.len() >= (rows - 1) * ld + cols);
     #[cfg(target_arch = "x86_64")]
-    if super::kernels::has_avx512() {
-        assert!(rows == 0 || x.len() >= (rows - 1) * ld + cols);
-        // SAFETY: AVX-512F detected; bounds asserted above.
-        unsafe { avx::softmax_scaled(x, rows, cols, ld, scale) };
-        return;
+    match crate::cpu::vector_isa() {
+        // SAFETY: the level is available on this CPU; bounds asserted above.
+        Isa::Avx512 => return unsafe { avx::softmax_scaled(x, rows, cols, ld, scale) },
+        Isa::Avx2 => return unsafe { avx2::softmax_scaled(x, rows, cols, ld, scale) },
+        _ => {}
     }
     for r in 0..rows {
         let row = &mut x[r * ld..r * ld + cols];
@@ -263,6 +270,216 @@ mod avx {
                 let v = _mm512_maskz_loadu_ps(mk, p.add(c));
                 _mm512_mask_storeu_ps(p.add(c), mk, _mm512_mul_ps(v, inv));
                 c += 16;
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    //! The AVX2 + FMA versions of [`super::avx`]: 8-lane vectors, 16 ymm registers, so tiles
+    //! of up to 6 rows × 16 columns (12 accumulators, two B vectors and a broadcast).
+    use super::Seg;
+    use std::arch::x86_64::*;
+
+    /// Lane mask (all-ones lanes first) selecting the low `n` of 8 lanes.
+    #[inline(always)]
+    unsafe fn mask8(n: usize) -> __m256i {
+        const M: [i32; 16] = [-1, -1, -1, -1, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0];
+        _mm256_loadu_si256(M.as_ptr().add(8 - n.min(8)) as *const __m256i)
+    }
+
+    /// Loads 8 floats, or the low lanes under `mk` when not `FULL`.
+    #[inline(always)]
+    unsafe fn load<const FULL: bool>(p: *const f32, mk: __m256i) -> __m256 {
+        if FULL {
+            _mm256_loadu_ps(p)
+        } else {
+            _mm256_maskload_ps(p, mk)
+        }
+    }
+
+    /// One MR × (8·NV) output tile at (row0, col0); `mk` masks the valid columns of each
+    /// vector (all lanes when `FULL`).
+    #[inline(always)]
+    unsafe fn tile<const MR: usize, const NV: usize, const FULL: bool>(
+        out: *mut f32,
+        ldo: usize,
+        row0: usize,
+        col0: usize,
+        mk: [__m256i; 2],
+        segs: &[Seg],
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); NV]; MR];
+        for s in segs {
+            let a = s.a.as_ptr().add(row0 * s.lda);
+            let b = s.b.as_ptr().add(col0);
+            let (lda, ldb) = (s.lda, s.ldb);
+            for l in 0..s.p {
+                let br = b.add(l * ldb);
+                let mut bv = [_mm256_setzero_ps(); NV];
+                for v in 0..NV {
+                    bv[v] = load::<FULL>(br.add(8 * v), mk[v]);
+                }
+                for r in 0..MR {
+                    let av = _mm256_set1_ps(*a.add(r * lda + l));
+                    for v in 0..NV {
+                        acc[r][v] = _mm256_fmadd_ps(av, bv[v], acc[r][v]);
+                    }
+                }
+            }
+        }
+        for r in 0..MR {
+            let o = out.add((row0 + r) * ldo + col0);
+            for v in 0..NV {
+                let p = o.add(8 * v);
+                let sum = _mm256_add_ps(load::<FULL>(p, mk[v]), acc[r][v]);
+                if FULL {
+                    _mm256_storeu_ps(p, sum);
+                } else {
+                    _mm256_maskstore_ps(p, mk[v], sum);
+                }
+            }
+        }
+    }
+
+    /// Every row of one column block, in balanced row tiles of at most 6 (8 rows → 4 + 4).
+    #[inline(always)]
+    unsafe fn rows<const NV: usize, const FULL: bool>(
+        out: *mut f32,
+        ldo: usize,
+        m: usize,
+        col0: usize,
+        mk: [__m256i; 2],
+        segs: &[Seg],
+    ) {
+        let rb = m.div_ceil(m.div_ceil(6));
+        let mut r = 0;
+        while r < m {
+            let h = rb.min(m - r);
+            match h {
+                1 => tile::<1, NV, FULL>(out, ldo, r, col0, mk, segs),
+                2 => tile::<2, NV, FULL>(out, ldo, r, col0, mk, segs),
+                3 => tile::<3, NV, FULL>(out, ldo, r, col0, mk, segs),
+                4 => tile::<4, NV, FULL>(out, ldo, r, col0, mk, segs),
+                5 => tile::<5, NV, FULL>(out, ldo, r, col0, mk, segs),
+                _ => tile::<6, NV, FULL>(out, ldo, r, col0, mk, segs),
+            }
+            r += h;
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn gemm_segs(out: &mut [f32], ldo: usize, m: usize, n: usize, segs: &[Seg]) {
+        let o = out.as_mut_ptr();
+        let mut c = 0;
+        while c < n {
+            let w = (n - c).min(16);
+            let mk = [mask8(w), mask8(w.saturating_sub(8))];
+            match w {
+                16 => rows::<2, true>(o, ldo, m, c, mk, segs),
+                9..=15 => rows::<2, false>(o, ldo, m, c, mk, segs),
+                8 => rows::<1, true>(o, ldo, m, c, mk, segs),
+                _ => rows::<1, false>(o, ldo, m, c, mk, segs),
+            }
+            c += 16;
+        }
+    }
+
+    /// e^x, lane for lane the same algorithm as `ops::fastmath::exp_f32` (Cephes range
+    /// reduction, degree-6 polynomial; clamped to [−87, 88], so no denormals come out).
+    #[inline(always)]
+    unsafe fn exp_ps(x: __m256) -> __m256 {
+        const MAGIC: f32 = 12_582_912.0;
+        let x = _mm256_min_ps(
+            _mm256_max_ps(x, _mm256_set1_ps(-87.0)),
+            _mm256_set1_ps(88.0),
+        );
+        let magic = _mm256_set1_ps(MAGIC);
+        let shifted = _mm256_fmadd_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), magic);
+        let n = _mm256_sub_ps(shifted, magic);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
+        let mut y = _mm256_set1_ps(1.987_569_1e-4);
+        for c in [
+            1.398_199_9e-3,
+            8.333_452e-3,
+            4.166_579_6e-2,
+            1.666_666_5e-1,
+            5.000_000_1e-1,
+        ] {
+            y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(c));
+        }
+        let y = _mm256_fmadd_ps(
+            y,
+            _mm256_mul_ps(r, r),
+            _mm256_add_ps(r, _mm256_set1_ps(1.0)),
+        );
+        // 2^n from the integer left in the low mantissa bits of `shifted`.
+        let ni = _mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_castps_si256(magic));
+        let pow2 = _mm256_slli_epi32::<23>(_mm256_add_epi32(ni, _mm256_set1_epi32(127)));
+        _mm256_mul_ps(y, _mm256_castsi256_ps(pow2))
+    }
+
+    /// Sum of the 8 lanes.
+    #[inline(always)]
+    unsafe fn hsum(v: __m256) -> f32 {
+        let q = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let d = _mm_add_ps(q, _mm_movehl_ps(q, q));
+        _mm_cvtss_f32(_mm_add_ss(d, _mm_shuffle_ps::<1>(d, d)))
+    }
+
+    /// Maximum of the 8 lanes.
+    #[inline(always)]
+    unsafe fn hmax(v: __m256) -> f32 {
+        let q = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let d = _mm_max_ps(q, _mm_movehl_ps(q, q));
+        _mm_cvtss_f32(_mm_max_ss(d, _mm_shuffle_ps::<1>(d, d)))
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn softmax_scaled(
+        x: &mut [f32],
+        rows: usize,
+        cols: usize,
+        ld: usize,
+        scale: f32,
+    ) {
+        let sc = _mm256_set1_ps(scale);
+        let ninf = _mm256_set1_ps(f32::NEG_INFINITY);
+        for r in 0..rows {
+            let p = x.as_mut_ptr().add(r * ld);
+            let mut mx = ninf;
+            let mut c = 0;
+            while c < cols {
+                let mk = mask8(cols - c);
+                let v = _mm256_blendv_ps(
+                    ninf,
+                    _mm256_maskload_ps(p.add(c), mk),
+                    _mm256_castsi256_ps(mk),
+                );
+                mx = _mm256_max_ps(mx, v);
+                c += 8;
+            }
+            let mxv = _mm256_set1_ps(hmax(mx));
+            let mut sum = _mm256_setzero_ps();
+            c = 0;
+            while c < cols {
+                let mk = mask8(cols - c);
+                let v = _mm256_maskload_ps(p.add(c), mk);
+                let e = exp_ps(_mm256_mul_ps(_mm256_sub_ps(v, mxv), sc));
+                let e = _mm256_and_ps(e, _mm256_castsi256_ps(mk));
+                sum = _mm256_add_ps(sum, e);
+                _mm256_maskstore_ps(p.add(c), mk, e);
+                c += 8;
+            }
+            let inv = _mm256_set1_ps(1.0 / hsum(sum));
+            c = 0;
+            while c < cols {
+                let mk = mask8(cols - c);
+                let v = _mm256_maskload_ps(p.add(c), mk);
+                _mm256_maskstore_ps(p.add(c), mk, _mm256_mul_ps(v, inv));
+                c += 8;
             }
         }
     }

@@ -5,6 +5,8 @@
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx2;
+#[doc(hidden)]
+pub mod hooks;
 pub mod isa;
 pub mod peak;
 pub(crate) mod simd;

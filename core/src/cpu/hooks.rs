@@ -1,0 +1,26 @@
+//! Entry points into crate-private kernels for the per-level oracle tests
+//! (`core/tests/isa_levels.rs`), which run in their own process so they can move the
+//! process-wide ISA cap. Not an API: hidden from the docs, shapes asserted as in the kernels.
+
+use crate::attention::fast::{self, Seg};
+
+/// `out[i·ldo + c] += Σ_seg Σ_l a[i·lda + l] · b[l·ldb + c]` for `i < m`, `c < n`, each
+/// segment given as `(a, lda, b, ldb, p)`: the attention step GEMM (`fast::gemm_segs`).
+pub fn attention_gemm_segs(
+    out: &mut [f32],
+    ldo: usize,
+    m: usize,
+    n: usize,
+    segs: &[(&[f32], usize, &[f32], usize, usize)],
+) {
+    let segs: Vec<Seg> = segs
+        .iter()
+        .map(|&(a, lda, b, ldb, p)| Seg { a, lda, b, ldb, p })
+        .collect();
+    fast::gemm_segs(out, ldo, m, n, &segs);
+}
+
+/// Row-wise softmax of `scale · x` in place (`fast::softmax_scaled`).
+pub fn attention_softmax_scaled(x: &mut [f32], rows: usize, cols: usize, ld: usize, scale: f32) {
+    fast::softmax_scaled(x, rows, cols, ld, scale);
+}
