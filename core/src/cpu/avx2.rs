@@ -107,6 +107,9 @@ unsafe fn mask8(n: usize) -> __m256i {
     _mm256_loadu_si256(M.as_ptr().add(8 - n.min(8)) as *const __m256i)
 }
 
+/// Weight rows fetched ahead by the first pass over a panel slice.
+const PF_ROWS: usize = 16;
+
 /// Row-block height for `m` rows with at most `mr` per block, balanced (8 rows → 4 + 4).
 #[inline]
 fn row_block(m: usize, mr: usize) -> usize {
@@ -145,10 +148,15 @@ pub(crate) unsafe fn panel<W: WeightLoad>(
             let r = rb.min(m - i);
             let (ap, bp, cp) = (a.add(i * lda), b.add(j), c.add(i * ldc + j));
             let rd = readable.saturating_sub(j).min(16);
+            // The first pass over a slice (left half, first rows) fetches both halves of each
+            // weight row ahead: the right half's pass then reads from cache, and the weights of
+            // a small-batch step stream from memory in order.
+            let pf = j == 0 && i == 0 && readable >= 32;
             macro_rules! go {
                 ($($n:literal)*) => {
-                    match r {
-                        $($n => mk::<$n, W>(wj, ap, lda, k, bp, ldb, rd, cols, cp, ldc, acc),)*
+                    match (r, pf) {
+                        $(($n, false) => mk::<$n, W, false>(wj, ap, lda, k, bp, ldb, rd, cols, cp, ldc, acc),
+                          ($n, true) => mk::<$n, W, true>(wj, ap, lda, k, bp, ldb, rd, cols, cp, ldc, acc),)*
                         _ => unreachable!("row blocks have 1..=6 rows"),
                     }
                 };
@@ -161,10 +169,11 @@ pub(crate) unsafe fn panel<W: WeightLoad>(
 }
 
 /// `R × 16` block: per depth step two weight vectors (widened by `W`) and `R` broadcasts of
-/// `a`, `2R` FMAs; sums scaled by `W`'s column factors, then stored (added to `c` with `acc`)
-/// under the `ncols` mask.
+/// `a`, `2R` FMAs (with `PF`, the 128 bytes `PF_ROWS` weight rows ahead are prefetched);
+/// sums scaled by `W`'s column factors, then stored (added to `c` with `acc`) under the
+/// `ncols` mask.
 #[target_feature(enable = "avx2,fma")]
-unsafe fn mk<const R: usize, W: WeightLoad>(
+unsafe fn mk<const R: usize, W: WeightLoad, const PF: bool>(
     w: W,
     a: *const f32,
     lda: usize,
@@ -182,6 +191,11 @@ unsafe fn mk<const R: usize, W: WeightLoad>(
     if readable >= 16 {
         for p in 0..k {
             let bp = b.add(p * ldb);
+            if PF {
+                let ahead = bp.wrapping_add(PF_ROWS * ldb) as *const i8;
+                _mm_prefetch::<_MM_HINT_T0>(ahead);
+                _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
+            }
             let (b0, b1) = (w.load8(bp), w.load8(bp.add(8)));
             for i in 0..R {
                 let av = _mm256_set1_ps(*a.add(i * lda + p));
