@@ -116,33 +116,47 @@ fn step_linears_match_oracle_at_every_level() {
                 (&f32_lin, w.data().to_vec(), "f32"),
                 (&bf16_lin, wr, "bf16"),
             ] {
-                let mut want = naive_xwt(x.data(), &wv, m, k, n);
-                for (i, v) in want.iter_mut().enumerate() {
-                    *v = gelu_f64(*v + b.data()[i % n] as f64);
-                }
-                // Strided output with a residual: y += GELU(x Wᵀ + b).
-                let ldy = n + 3;
-                let old: Vec<f32> = (0..m * ldy).map(|i| (i % 5) as f32 * 0.5).collect();
-                let mut y = old.clone();
-                lin.forward_into(x.data(), m, &mut y, ldy, Epilogue::Gelu, true);
-                let mut got = Vec::with_capacity(m * n);
-                for i in 0..m {
-                    for j in 0..ldy {
-                        let (g, o) = (y[i * ldy + j], old[i * ldy + j]);
-                        if j < n {
-                            got.push(g - o);
-                        } else {
-                            assert_eq!(g, o, "{isa} {name}: pad column ({i},{j}) written");
+                // Every epilogue form: y (+)= act(x Wᵀ + b), strided output.
+                for (act, accumulate) in [
+                    (Epilogue::Gelu, true),
+                    (Epilogue::Gelu, false),
+                    (Epilogue::None, true),
+                    (Epilogue::Relu, false),
+                ] {
+                    let mut want = naive_xwt(x.data(), &wv, m, k, n);
+                    for (i, v) in want.iter_mut().enumerate() {
+                        let z = *v + b.data()[i % n] as f64;
+                        *v = match act {
+                            Epilogue::Gelu => gelu_f64(z),
+                            Epilogue::Relu => z.max(0.0),
+                            Epilogue::None => z,
+                        };
+                    }
+                    let ldy = n + 3;
+                    let old: Vec<f32> = (0..m * ldy).map(|i| (i % 5) as f32 * 0.5).collect();
+                    let mut y = old.clone();
+                    lin.forward_into(x.data(), m, &mut y, ldy, act, accumulate);
+                    let mut got = Vec::with_capacity(m * n);
+                    for i in 0..m {
+                        for j in 0..ldy {
+                            let (g, o) = (y[i * ldy + j], old[i * ldy + j]);
+                            if j >= n {
+                                assert_eq!(g, o, "{isa} {name}: pad column ({i},{j}) written");
+                            } else if accumulate {
+                                got.push(g - o);
+                            } else {
+                                got.push(g);
+                            }
                         }
                     }
+                    let tol = 1e-5 * (k as f64).sqrt().max(1.0);
+                    assert_close(
+                        &got,
+                        &want,
+                        tol,
+                        &format!("{isa} {name} {act:?} acc {accumulate} linear {m}x{k}x{n}"),
+                    );
                 }
-                let tol = 1e-5 * (k as f64).sqrt().max(1.0);
-                assert_close(
-                    &got,
-                    &want,
-                    tol,
-                    &format!("{isa} {name} linear {m}x{k}x{n}"),
-                );
             }
         }
     });

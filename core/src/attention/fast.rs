@@ -437,6 +437,35 @@ mod avx2 {
         _mm_cvtss_f32(_mm_max_ss(d, _mm_shuffle_ps::<1>(d, d)))
     }
 
+    /// Loads the `c`-th 8-lane chunk of a `cols`-wide row (masked past the end: `fill` there).
+    #[inline(always)]
+    unsafe fn chunk(p: *const f32, c: usize, cols: usize, fill: __m256) -> __m256 {
+        if c + 8 <= cols {
+            _mm256_loadu_ps(p.add(c))
+        } else {
+            let mk = mask8(cols - c);
+            _mm256_blendv_ps(
+                fill,
+                _mm256_maskload_ps(p.add(c), mk),
+                _mm256_castsi256_ps(mk),
+            )
+        }
+    }
+
+    /// Stores the `c`-th chunk (masked past the end).
+    #[inline(always)]
+    unsafe fn put(p: *mut f32, c: usize, cols: usize, v: __m256) {
+        if c + 8 <= cols {
+            _mm256_storeu_ps(p.add(c), v)
+        } else {
+            _mm256_maskstore_ps(p.add(c), mask8(cols - c), v)
+        }
+    }
+
+    /// Rows up to this wide keep their exponentials in registers (one store per value; a
+    /// masked store read back soon after stalls on store forwarding).
+    const HELD: usize = 64;
+
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn softmax_scaled(
         x: &mut [f32],
@@ -447,39 +476,47 @@ mod avx2 {
     ) {
         let sc = _mm256_set1_ps(scale);
         let ninf = _mm256_set1_ps(f32::NEG_INFINITY);
+        let zero = _mm256_setzero_ps();
         for r in 0..rows {
             let p = x.as_mut_ptr().add(r * ld);
             let mut mx = ninf;
-            let mut c = 0;
-            while c < cols {
-                let mk = mask8(cols - c);
-                let v = _mm256_blendv_ps(
-                    ninf,
-                    _mm256_maskload_ps(p.add(c), mk),
-                    _mm256_castsi256_ps(mk),
-                );
-                mx = _mm256_max_ps(mx, v);
-                c += 8;
+            for c in (0..cols).step_by(8) {
+                mx = _mm256_max_ps(mx, chunk(p, c, cols, ninf));
             }
             let mxv = _mm256_set1_ps(hmax(mx));
-            let mut sum = _mm256_setzero_ps();
-            c = 0;
-            while c < cols {
-                let mk = mask8(cols - c);
-                let v = _mm256_maskload_ps(p.add(c), mk);
-                let e = exp_ps(_mm256_mul_ps(_mm256_sub_ps(v, mxv), sc));
-                let e = _mm256_and_ps(e, _mm256_castsi256_ps(mk));
-                sum = _mm256_add_ps(sum, e);
-                _mm256_maskstore_ps(p.add(c), mk, e);
-                c += 8;
-            }
-            let inv = _mm256_set1_ps(1.0 / hsum(sum));
-            c = 0;
-            while c < cols {
-                let mk = mask8(cols - c);
-                let v = _mm256_maskload_ps(p.add(c), mk);
-                _mm256_maskstore_ps(p.add(c), mk, _mm256_mul_ps(v, inv));
-                c += 8;
+            // exp((v − max)·scale), zero past the end of the row.
+            let ex = |c: usize| {
+                let e = exp_ps(_mm256_mul_ps(
+                    _mm256_sub_ps(chunk(p, c, cols, mxv), mxv),
+                    sc,
+                ));
+                if c + 8 <= cols {
+                    e
+                } else {
+                    _mm256_and_ps(e, _mm256_castsi256_ps(mask8(cols - c)))
+                }
+            };
+            let mut sum = zero;
+            if cols <= HELD {
+                let mut held = [zero; HELD / 8];
+                for (i, c) in (0..cols).step_by(8).enumerate() {
+                    held[i] = ex(c);
+                    sum = _mm256_add_ps(sum, held[i]);
+                }
+                let inv = _mm256_set1_ps(1.0 / hsum(sum));
+                for (i, c) in (0..cols).step_by(8).enumerate() {
+                    put(p, c, cols, _mm256_mul_ps(held[i], inv));
+                }
+            } else {
+                for c in (0..cols).step_by(8) {
+                    let e = ex(c);
+                    sum = _mm256_add_ps(sum, e);
+                    put(p, c, cols, e);
+                }
+                let inv = _mm256_set1_ps(1.0 / hsum(sum));
+                for c in (0..cols).step_by(8) {
+                    put(p, c, cols, _mm256_mul_ps(chunk(p, c, cols, zero), inv));
+                }
             }
         }
     }

@@ -537,23 +537,18 @@ impl PackedLinear {
             }
         }
         // Epilogue: bias, activation, residual (values still in cache).
+        let bias = self.bias.as_deref().map_or(&[][..], |b| &b[j0..j1]);
+        if bias.is_empty() && act == Epilogue::None {
+            return;
+        }
         for (r, i) in (i0..i0 + mc).enumerate() {
             let row = std::slice::from_raw_parts_mut(y.0.add(i * ldy + j0), w);
-            if let Some(b) = &self.bias {
-                for (v, &bv) in row.iter_mut().zip(&b[j0..j1]) {
-                    *v += bv;
-                }
-            }
-            match act {
-                Epilogue::None => {}
-                Epilogue::Gelu => row.iter_mut().for_each(|v| *v = gelu_scalar(*v)),
-                Epilogue::Relu => row.iter_mut().for_each(|v| *v = v.max(0.0)),
-            }
-            if fused_acc {
-                for (v, &ov) in row.iter_mut().zip(&old[r * w..(r + 1) * w]) {
-                    *v += ov;
-                }
-            }
+            let old = if fused_acc {
+                &old[r * w..(r + 1) * w]
+            } else {
+                &[][..]
+            };
+            epilogue_row(row, bias, old, act);
         }
     }
 }
@@ -591,6 +586,41 @@ fn finish_row(out: &mut [f32], v: &[f32], bias: &[f32], act: Epilogue, accumulat
         (Epilogue::Gelu, true) => finish::<1, true>(out, v, bias),
         (Epilogue::Relu, false) => finish::<2, false>(out, v, bias),
         (Epilogue::Relu, true) => finish::<2, true>(out, v, bias),
+    }
+}
+}
+
+/// `row = act(row + bias) (+ old)` (`bias` / `old` empty: none); `ACT` as in [`finish`].
+#[inline(always)]
+fn epilogue<const ACT: u8>(row: &mut [f32], bias: &[f32], old: &[f32]) {
+    let act = |x: f32| match ACT {
+        1 => gelu_scalar(x),
+        2 => x.max(0.0),
+        _ => x,
+    };
+    match (bias.is_empty(), old.is_empty()) {
+        (true, true) => row.iter_mut().for_each(|v| *v = act(*v)),
+        (false, true) => row
+            .iter_mut()
+            .zip(bias)
+            .for_each(|(v, &b)| *v = act(*v + b)),
+        (true, false) => row.iter_mut().zip(old).for_each(|(v, &o)| *v = act(*v) + o),
+        (false, false) => row
+            .iter_mut()
+            .zip(bias)
+            .zip(old)
+            .for_each(|((v, &b), &o)| *v = act(*v + b) + o),
+    }
+}
+
+crate::attention::kernels::multiversion! {
+/// The panel path's epilogue on one row segment, at the active SIMD width (the GELU of the
+/// FFN's wide layer is most of a small-config step's non-GEMM time otherwise).
+fn epilogue_row(row: &mut [f32], bias: &[f32], old: &[f32], act: Epilogue) {
+    match act {
+        Epilogue::None => epilogue::<0>(row, bias, old),
+        Epilogue::Gelu => epilogue::<1>(row, bias, old),
+        Epilogue::Relu => epilogue::<2>(row, bias, old),
     }
 }
 }
