@@ -113,6 +113,7 @@ pub(crate) fn softmax_scaled(x: &mut [f32], rows: usize, cols: usize, ld: usize,
 
 #[cfg(target_arch = "x86_64")]
 mod avx {
+    #![allow(clippy::needless_range_loop, clippy::excessive_precision)]
     use super::Seg;
     use std::arch::x86_64::*;
 
@@ -279,6 +280,7 @@ mod avx {
 mod avx2 {
     //! The AVX2 + FMA versions of [`super::avx`]: 8-lane vectors, 16 ymm registers, so tiles
     //! of up to 6 rows × 16 columns (12 accumulators, two B vectors and a broadcast).
+    #![allow(clippy::needless_range_loop, clippy::excessive_precision)]
     use super::Seg;
     use std::arch::x86_64::*;
 

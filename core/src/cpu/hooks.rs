@@ -4,6 +4,9 @@
 
 use crate::attention::fast::{self, Seg};
 
+/// One inner-dimension segment: `(a, lda, b, ldb, p)`.
+pub type SegSpec<'a> = (&'a [f32], usize, &'a [f32], usize, usize);
+
 /// `out[i·ldo + c] += Σ_seg Σ_l a[i·lda + l] · b[l·ldb + c]` for `i < m`, `c < n`, each
 /// segment given as `(a, lda, b, ldb, p)`: the attention step GEMM (`fast::gemm_segs`).
 pub fn attention_gemm_segs(
@@ -11,7 +14,7 @@ pub fn attention_gemm_segs(
     ldo: usize,
     m: usize,
     n: usize,
-    segs: &[(&[f32], usize, &[f32], usize, usize)],
+    segs: &[SegSpec],
 ) {
     let segs: Vec<Seg> = segs
         .iter()
