@@ -9,13 +9,7 @@ pub type SegSpec<'a> = (&'a [f32], usize, &'a [f32], usize, usize);
 
 /// `out[i·ldo + c] += Σ_seg Σ_l a[i·lda + l] · b[l·ldb + c]` for `i < m`, `c < n`, each
 /// segment given as `(a, lda, b, ldb, p)`: the attention step GEMM (`fast::gemm_segs`).
-pub fn attention_gemm_segs(
-    out: &mut [f32],
-    ldo: usize,
-    m: usize,
-    n: usize,
-    segs: &[SegSpec],
-) {
+pub fn attention_gemm_segs(out: &mut [f32], ldo: usize, m: usize, n: usize, segs: &[SegSpec]) {
     let segs: Vec<Seg> = segs
         .iter()
         .map(|&(a, lda, b, ldb, p)| Seg { a, lda, b, ldb, p })
