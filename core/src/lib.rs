@@ -13,6 +13,8 @@ pub mod rng;
 pub mod spec;
 pub mod team;
 pub mod tensor;
+#[doc(hidden)]
+pub mod testing;
 pub mod threads;
 
 pub use error::{CoreError, Result};

@@ -7,8 +7,8 @@
 //! binary); the tests here take one lock, so they also never see each other's cap.
 
 use crosta_core::attention::{
-    sta_forward, sta_naive, window_attention_forward, window_attention_naive, StaCache,
-    StaStepConfig, StaStrategy,
+    sta_forward, sta_naive, window_attention_forward, window_attention_naive, History, StaCache,
+    StaInputs, StaStepConfig, StaStrategy,
 };
 use crosta_core::cpu::{self, Isa};
 use crosta_core::ops::activation::{gelu, gelu_f64};
@@ -175,12 +175,13 @@ fn attention_matches_oracle_at_every_level() {
             let s = rand(&[b, h, tl, n, ds], seed + 2);
             let v = rand(&[b, h, tl, n, dv], seed + 3);
             let e = rand(&[h, k + 1, n, ds], seed + 4);
-            let want = sta_naive(&q, &kk, &s, &e, &v, k);
+            let (x, hist) = (StaInputs::new(&q, &kk, &s, &e, &v), History::exact(k));
+            let want = sta_naive(x, &hist);
             let rel = |a: &Tensor, w: &Tensor| {
                 let mx = w.data().iter().fold(1e-3f32, |m, x| m.max(x.abs()));
                 a.max_abs_diff(w) / mx
             };
-            let seq = sta_forward(&q, &kk, &s, &e, &v, k);
+            let seq = sta_forward(x, &hist).0;
             assert!(rel(&seq, &want) < 1e-4, "{isa} sta sequence");
             for strategy in [
                 StaStrategy::Recompute,
@@ -195,7 +196,7 @@ fn attention_matches_oracle_at_every_level() {
                     dk,
                     ds,
                     dv,
-                    history: k,
+                    history: hist,
                     strategy,
                 };
                 let mut cache = StaCache::new(cfg, &e);

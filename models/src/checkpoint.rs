@@ -11,10 +11,11 @@
 
 use crate::config::ModelConfig;
 use crate::error::{pstr, ModelError, Result};
+use crate::factory::build_policy;
 use crate::limits::check_param_count;
 use crate::normalize::{Normalizer, NORMALIZER_PREFIX};
 use crate::normalized_policy::NormalizedPolicy;
-use crate::policy::{build_policy, Policy};
+use crate::policy::Policy;
 use crosta_autograd::{SafeFile, SafeWriter, OPTIM_PREFIX};
 use crosta_core::{EnvSpec, Tensor};
 use std::collections::BTreeMap;
@@ -129,7 +130,7 @@ pub fn read_policy_meta(
             path: path.clone(),
             detail: format!("metadata 'env_spec' is not a valid env spec: {e}"),
         })?;
-    crate::policy::validate_spec(&spec).map_err(|e| ModelError::Checkpoint {
+    crate::factory::validate_spec(&spec).map_err(|e| ModelError::Checkpoint {
         path: path.clone(),
         detail: format!("metadata 'env_spec': {e}"),
     })?;

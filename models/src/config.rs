@@ -2,6 +2,7 @@
 //! overrides and validation (every error names the source and the field).
 
 use crate::error::{ModelError, Result};
+use crosta_core::attention::History;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -92,6 +93,11 @@ pub struct ModelConfig {
     pub tcn_kernel: usize,
     /// Layers of the TCN / LSTM baselines.
     pub temporal_layers: usize,
+    /// STA lag clamp R (docs/sta.md §6): lags ≥ R share the embedding E_R, so the lag
+    /// embeddings have min(R, k)+1 rows and a step costs O(R) whatever k is. Absent: every lag
+    /// 0..=k has its own embedding (the paper's formula). `sta` only; 1 ≤ R ≤ k.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lag_clamp: Option<usize>,
 }
 
 /// The same fields, all optional: a TOML override file (plus `preset`, the base to start from).
@@ -109,6 +115,7 @@ struct ConfigOverride {
     rnn_hidden: Option<usize>,
     tcn_kernel: Option<usize>,
     temporal_layers: Option<usize>,
+    lag_clamp: Option<usize>,
 }
 
 impl ModelConfig {
@@ -126,6 +133,7 @@ impl ModelConfig {
             rnn_hidden: 512,
             tcn_kernel: 2,
             temporal_layers: 4,
+            lag_clamp: None,
         }
         .normalized()
     }
@@ -209,6 +217,9 @@ impl ModelConfig {
         set(&mut c.rnn_hidden, o.rnn_hidden);
         set(&mut c.tcn_kernel, o.tcn_kernel);
         set(&mut c.temporal_layers, o.temporal_layers);
+        if o.lag_clamp.is_some() {
+            c.lag_clamp = o.lag_clamp;
+        }
         if arch == Arch::Nohist && c.history != 0 && o.history.is_some() {
             return Err(ModelError::Config {
                 context: context.into(),
@@ -277,7 +288,30 @@ impl ModelConfig {
                 format!("nohist requires 0, found {}", self.history),
             );
         }
+        if let Some(r) = self.lag_clamp {
+            if self.arch != Arch::Sta {
+                return err(
+                    "lag_clamp",
+                    format!(
+                        "applies to arch sta only (found arch {}); remove it",
+                        self.arch.name()
+                    ),
+                );
+            }
+            if r == 0 || r > self.history {
+                return err(
+                    "lag_clamp",
+                    format!("must lie in 1..=history ({}), found {r}", self.history),
+                );
+            }
+        }
         Ok(())
+    }
+
+    /// The policy's history: window length k and lag plan (exact, or clamped at
+    /// `lag_clamp`), the one value sequence mode and step mode both read.
+    pub fn history_plan(&self) -> History {
+        History::new(self.history, self.lag_clamp)
     }
 
     /// Head width d / H.
@@ -354,6 +388,32 @@ mod tests {
             ModelConfig::from_preset_or_file("small", Arch::Sa).unwrap(),
             ModelConfig::small(Arch::Sa)
         );
+    }
+
+    #[test]
+    fn lag_clamp_field_is_validated_and_optional_in_json() {
+        let c = ModelConfig::from_toml_str(
+            "preset = \"small\"\nhistory = 63\nlag_clamp = 16\n",
+            "t.toml",
+            Arch::Sta,
+        )
+        .unwrap();
+        assert_eq!(c.history_plan(), History::clamped(63, 16));
+        assert_eq!(ModelConfig::from_json(&c.to_json(), "x").unwrap(), c);
+        // Absent means exact, and is not written (older checkpoints read the same).
+        let plain = ModelConfig::small(Arch::Sta);
+        assert!(!plain.to_json().contains("lag_clamp"));
+        assert_eq!(plain.history_plan(), History::exact(15));
+        for (text, arch) in [
+            ("history = 8\nlag_clamp = 9\n", Arch::Sta),
+            ("lag_clamp = 0\n", Arch::Sta),
+            ("lag_clamp = 4\n", Arch::Xattn),
+        ] {
+            let e = ModelConfig::from_toml_str(text, "t.toml", arch)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("lag_clamp") && e.contains("t.toml"), "{e}");
+        }
     }
 
     #[test]

@@ -10,16 +10,21 @@ pub use crosta_autograd::atomic_file;
 pub mod checkpoint;
 pub mod config;
 pub mod encoder;
+pub mod episode;
+pub mod factory;
+mod input_check;
 pub mod json_object;
 pub mod limits;
 mod nn;
 pub mod normalize;
 pub mod normalized_policy;
+pub mod observation;
 pub mod policy;
 #[cfg(test)]
 mod policy_tests;
 pub mod report;
 mod sa;
+mod self_attn;
 mod temporal;
 mod transformer;
 mod window_buf;
@@ -27,9 +32,12 @@ mod xattn;
 
 pub use checkpoint::{load_policy, save_policy};
 pub use config::{Arch, ModelConfig};
+pub use episode::{EpisodeState, StepMode};
+pub use factory::{build_policy, validate_spec};
 pub use normalize::{Affine, Normalizer};
 pub use normalized_policy::NormalizedPolicy;
-pub use policy::{build_policy, EpisodeState, Policy, SeqBatch, StepMode, StepObs};
+pub use observation::{SeqBatch, StepObs};
+pub use policy::{AttentionMaps, Policy};
 pub use report::param_report;
 
 pub mod train;

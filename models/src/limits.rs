@@ -221,7 +221,7 @@ pub fn param_count(cfg: &ModelConfig, spec: &EnvSpec) -> u128 {
     match cfg.arch {
         Arch::Sta | Arch::Nohist | Arch::Xattn => {
             let cross_linears = if cfg.arch == Arch::Xattn { 4 } else { 5 };
-            let lag = (u(cfg.history) + 1) * n_tokens * d;
+            let lag = u(cfg.history_plan().lag_rows()) * n_tokens * d;
             let block = 3 * d + self_attn + cross_linears * linear(d, d) + lag + ffn;
             enc + linear(p, d) + a * d + layers * block + d + mlp(d, d, 1)
         }

@@ -5,10 +5,12 @@
 //! works in raw units. Parameters, states and attention maps are the inner policy's.
 
 use crate::config::ModelConfig;
+use crate::episode::EpisodeState;
 use crate::error::{ModelError, Result};
+use crate::input_check::{check_seq, check_step};
 use crate::normalize::Normalizer;
-use crate::policy::{check_seq, check_step, AttentionMaps, EpisodeState, Policy};
-use crate::policy::{SeqBatch, StepObs};
+use crate::observation::{SeqBatch, StepObs};
+use crate::policy::{AttentionMaps, Policy};
 use crosta_autograd::{Graph, ParamStore, Var};
 use crosta_core::{EnvSpec, Tensor};
 

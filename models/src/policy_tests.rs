@@ -3,9 +3,12 @@
 
 use crate::checkpoint::{load_policy, save_policy};
 use crate::config::{Arch, ModelConfig};
+use crate::episode::StepMode;
+use crate::factory::build_policy;
 use crate::normalize::{Affine, Normalizer};
 use crate::normalized_policy::NormalizedPolicy;
-use crate::policy::{build_policy, Policy, SeqBatch, StepMode, StepObs};
+use crate::observation::{SeqBatch, StepObs};
+use crate::policy::Policy;
 use crate::report::{format_param_report, param_report};
 use crosta_autograd::{AdamW, Graph, Optimizer};
 use crosta_core::rng::{normal_tensor, Rng};
@@ -51,6 +54,7 @@ fn tiny(arch: Arch) -> ModelConfig {
         rnn_hidden: 16,
         tcn_kernel: 2,
         temporal_layers: 4,
+        lag_clamp: None,
     }
     .normalized()
 }
@@ -360,6 +364,123 @@ arch_tests! {
     sa: Arch::Sa, true;
     tcn: Arch::Tcn, false;
     lstm: Arch::Lstm, false;
+}
+
+/// `EpisodeState::with_history(K)`: for every arch and both step modes, with ragged episode
+/// starts, the action at t equals the sequence forward over only the last K+1 steps of the
+/// episode (what the runner's replay used to compute), and differs from the full history.
+#[test]
+fn with_history_equals_sequence_over_the_last_k_plus_one_steps() {
+    let spec = state_spec();
+    for arch in Arch::ALL {
+        let p = build_policy(&tiny(arch), &spec, 4).unwrap();
+        let streams: Vec<Stream> = (0..2).map(|e| stream(&spec, 24, 60 + e, &[3])).collect();
+        for mode in [StepMode::Exact, StepMode::Cached] {
+            for big_k in [0usize, 3]
+                .into_iter()
+                .filter(|&kk| kk <= p.config().history)
+            {
+                let mut st = p.new_state(2).with_mode(mode).with_history(big_k).unwrap();
+                assert_eq!(st.history(), big_k);
+                let mut full = p.new_state(2).with_mode(mode);
+                let mut ep_start = [0usize; 2];
+                let mut differs = false;
+                for t in 0..20 {
+                    let flags = [t == 0, t == 0 || t == 9];
+                    for e in 0..2 {
+                        if flags[e] {
+                            ep_start[e] = t;
+                        }
+                    }
+                    let obs = obs_of(&streams, &[t; 2], &flags);
+                    let y = p.step(&mut st, &obs).unwrap();
+                    let yf = p.step(&mut full, &obs).unwrap();
+                    for e in 0..2 {
+                        let from = ep_start[e].max(t.saturating_sub(big_k));
+                        let w = seq_actions(&*p, &streams[e], from..t + 1);
+                        let what = format!("{arch:?} {mode:?} K {big_k} env {e} t {t}");
+                        assert_close(&y.select(0, e), &w.select(0, w.dim(0) - 1), &what);
+                        if t - ep_start[e] > big_k {
+                            differs |= y.select(0, e).max_abs_diff(&yf.select(0, e)) > 1e-6;
+                        }
+                    }
+                }
+                if arch != Arch::Nohist {
+                    assert!(
+                        differs,
+                        "{arch:?} {mode:?} K {big_k}: history never mattered"
+                    );
+                }
+            }
+        }
+        // K = k is the plain path; K > k is refused with a one-line error.
+        let k = p.config().history;
+        assert_eq!(p.new_state(1).with_history(k).unwrap().history(), k);
+        let e = p
+            .new_state(1)
+            .with_history(k + 1)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("--history") && !e.contains('\n'), "{e}");
+    }
+}
+
+/// A k = 63 STA model with the lag clamp R = 16 (model config field `lag_clamp`): lag
+/// embeddings of R+1 rows, trains (every parameter gets a gradient), and steps equal to the
+/// sequence forward in both modes past the window.
+#[test]
+fn clamped_long_history_trains_and_steps() {
+    let spec = state_spec();
+    let cfg = ModelConfig {
+        history: 63,
+        lag_clamp: Some(16),
+        n_layers: 1,
+        ..tiny(Arch::Sta)
+    };
+    let mut p = build_policy(&cfg, &spec, 9).unwrap();
+    let lag = p
+        .params()
+        .iter()
+        .find(|(_, q)| q.name.ends_with("cross.lag_emb"))
+        .map(|(_, q)| q.value.shape().to_vec())
+        .unwrap();
+    assert_eq!(lag, vec![17, 3, 16]);
+    let t_len = 70;
+    let s = stream(&spec, t_len, 13, &[5, 40]);
+    // One training step over a 64-step window: gradients everywhere, finite loss.
+    let g = Graph::new();
+    let y = p.forward_sequence(&g, &seq_of(&s, 0..64)).unwrap();
+    let target = g.constant(Tensor::zeros(&[1, 64, spec.action_dim]));
+    let loss = g.mse_masked(y, target, &[1.0; 64]);
+    assert!(g.value(loss).data()[0].is_finite());
+    let grads = g.backward(loss);
+    p.params_mut().accumulate(&grads);
+    for (_, q) in p.params().iter() {
+        let norm: f32 = q.grad.as_ref().unwrap().data().iter().map(|x| x * x).sum();
+        assert!(norm > 0.0, "zero gradient for {}", q.name);
+    }
+    AdamW::new(1e-3).step(p.params_mut());
+    // Step mode (new state after the update) equals sequence mode.
+    let full = seq_actions(&*p, &s, 0..t_len);
+    for mode in [StepMode::Exact, StepMode::Cached] {
+        let mut st = p.new_state(1).with_mode(mode);
+        for t in 0..t_len {
+            let y = p
+                .step(&mut st, &obs_of(std::slice::from_ref(&s), &[t], &[t == 0]))
+                .unwrap();
+            let want = match mode {
+                // Exact: the sequence over W(t) (64 steps once t ≥ 63).
+                StepMode::Exact if t >= 64 => {
+                    let w = seq_actions(&*p, &s, t - 63..t + 1);
+                    w.select(0, 63)
+                }
+                // Cached (and Exact while t ≤ k): the whole-episode sequence.
+                _ => full.select(0, t),
+            };
+            assert_close(&y.select(0, 0), &want, &format!("k 63 R 16 {mode:?} t {t}"));
+        }
+    }
 }
 
 #[test]

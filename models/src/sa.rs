@@ -6,13 +6,13 @@
 
 use crate::config::ModelConfig;
 use crate::encoder::Encoder;
+use crate::episode::{EpisodeState, StepMode};
 use crate::error::Result;
+use crate::input_check::{check_seq, step_as_seq};
 use crate::nn::{Act, Builder, Ctx, Linear, Mlp, RmsNorm};
-use crate::policy::{
-    begin_step, check_seq, check_step, end_step, step_as_seq, EpisodeState, Policy, SeqBatch,
-    StepMode, StepObs,
-};
-use crate::transformer::SelfAttn;
+use crate::observation::{SeqBatch, StepObs};
+use crate::policy::{run_step, Policy, StepEnvs};
+use crate::self_attn::SelfAttn;
 use crosta_autograd::{Graph, ParamId, ParamStore, Var};
 use crosta_core::attention::KvCache;
 use crosta_core::rng::Rng;
@@ -137,15 +137,22 @@ impl Policy for SaPolicy {
     }
 
     fn step(&self, state: &mut EpisodeState, obs: &StepObs) -> Result<Tensor> {
-        check_step(&self.spec, state.num_envs, obs)?;
-        let reset = begin_step(state, obs);
+        run_step(self, &self.spec, state, obs)
+    }
+}
+
+impl StepEnvs for SaPolicy {
+    fn step_envs(
+        &self,
+        state: &mut EpisodeState,
+        obs: &StepObs,
+        reset: &[usize],
+    ) -> Result<Tensor> {
         if state.mode() == StepMode::Exact {
-            let y = state.window.recompute(&self.spec, |sb, _| {
+            return state.window.recompute(&self.spec, |sb, _| {
                 let g = Graph::inference();
                 Ok((*g.value(self.forward_sequence(&g, sb)?)).clone())
-            })?;
-            end_step(state);
-            return Ok(y);
+            });
         }
         let num_envs = state.num_envs;
         let caches: &mut Vec<KvCache> = state.inner_mut();
@@ -158,7 +165,7 @@ impl Policy for SaPolicy {
                 }),
             );
         }
-        for &e in &reset {
+        for &e in reset {
             caches.iter_mut().for_each(|c| c.reset_env(e));
         }
         let g = Graph::inference();
@@ -176,7 +183,6 @@ impl Policy for SaPolicy {
             x = g.add(x, f);
         }
         let y = g.value(self.output(c, x));
-        end_step(state);
         let b = y.dim(0);
         Ok(y.reshaped(&[b, self.spec.action_dim]))
     }

@@ -9,12 +9,12 @@
 
 use crate::config::{Arch, ModelConfig};
 use crate::encoder::Encoder;
+use crate::episode::EpisodeState;
 use crate::error::Result;
+use crate::input_check::{check_seq, step_as_seq};
 use crate::nn::{Act, Builder, Ctx, LayerNorm, Linear, Mlp};
-use crate::policy::{
-    begin_step, check_seq, check_step, end_step, step_as_seq, EpisodeState, Policy, SeqBatch,
-    StepObs,
-};
+use crate::observation::{SeqBatch, StepObs};
+use crate::policy::{run_step, Policy, StepEnvs};
 use crosta_autograd::{Graph, ParamId, ParamStore, Var};
 use crosta_core::rng::{uniform_tensor, Rng};
 use crosta_core::{EnvSpec, Tensor};
@@ -222,14 +222,25 @@ impl Policy for TemporalPolicy {
         let st = TemporalState {
             feats: vec![VecDeque::new(); num_envs],
         };
-        EpisodeState::new(num_envs, 0, Box::new(st))
+        EpisodeState::new(num_envs, self.cfg.history, Box::new(st)).with_own_window()
     }
 
     fn step(&self, state: &mut EpisodeState, obs: &StepObs) -> Result<Tensor> {
-        check_step(&self.spec, state.num_envs, obs)?;
-        let reset = begin_step(state, obs);
+        run_step(self, &self.spec, state, obs)
+    }
+}
+
+impl StepEnvs for TemporalPolicy {
+    fn step_envs(
+        &self,
+        state: &mut EpisodeState,
+        obs: &StepObs,
+        reset: &[usize],
+    ) -> Result<Tensor> {
+        // The last ≤ K+1 features per env (K = the state's history, k unless shortened).
+        let cap = state.history() + 1;
         let st: &mut TemporalState = state.inner_mut();
-        for &e in &reset {
+        for &e in reset {
             st.feats[e].clear();
         }
         let g = Graph::inference();
@@ -239,7 +250,6 @@ impl Policy for TemporalPolicy {
         };
         let f = g.value(self.features(c, &step_as_seq(obs)));
         let (b, h, a) = (f.dim(0), f.dim(2), self.spec.action_dim);
-        let cap = self.cfg.history + 1;
         for (e, q) in st.feats.iter_mut().enumerate() {
             q.push_back(f.data()[e * h..(e + 1) * h].to_vec());
             if q.len() > cap {
@@ -265,7 +275,6 @@ impl Policy for TemporalPolicy {
                 out[e * a..(e + 1) * a].copy_from_slice(&y.data()[i * a..(i + 1) * a]);
             }
         }
-        end_step(state);
         Ok(Tensor::from_vec(out, &[b, a]))
     }
 }

@@ -1,9 +1,10 @@
-//! Exact step mode for any policy: a per-env ring of the last k+1 raw observations, and a
-//! step that re-runs the sequence forward over each env's window W(t) (envs of equal window
-//! length batched together) and keeps the last position.
+//! The observation window of step mode: a per-env ring of the last K+1 observations. Exact
+//! mode re-runs the sequence forward over each env's window W(t) (envs of equal window length
+//! batched together) and keeps the last position; Cached mode with a shorter history K
+//! replays the window through the caches ([`ObsWindow::replay_step`]).
 
 use crate::error::Result;
-use crate::policy::{SeqBatch, StepObs};
+use crate::observation::{SeqBatch, StepObs};
 use crosta_core::{EnvSpec, Tensor, TensorU8};
 use std::collections::{BTreeMap, VecDeque};
 
@@ -61,6 +62,65 @@ impl ObsWindow {
             if q.len() > self.cap {
                 q.pop_front();
             }
+        }
+    }
+
+    /// Clears the envs whose episode starts in `o`, then appends `o`.
+    pub fn push_episode(&mut self, o: &StepObs) {
+        for (e, &start) in o.episode_start.iter().enumerate() {
+            if start {
+                self.reset(e);
+            }
+        }
+        self.push(o);
+    }
+
+    /// The longest window held (steps).
+    pub fn longest(&self) -> usize {
+        self.envs.iter().map(VecDeque::len).max().unwrap_or(0)
+    }
+
+    /// Step `j` of a replay of `len` steps (`template`: the newest observation, for shapes).
+    /// Each env's window is right-aligned: a shorter one is padded at the front with its
+    /// first row, flagged as an episode start up to and including its real first step, so
+    /// every env's replay ends with exactly its window, started from cleared caches.
+    pub fn replay_step(&self, template: &StepObs, j: usize, len: usize) -> StepObs {
+        let b = self.envs.len();
+        let mut proprio = Vec::with_capacity(template.proprio.numel());
+        let mut extero = Vec::new();
+        let mut rgb: Vec<Vec<u8>> = template
+            .rgb
+            .iter()
+            .map(|im| Vec::with_capacity(im.numel()))
+            .collect();
+        let mut present = Vec::with_capacity(b);
+        let mut start = Vec::with_capacity(b);
+        for ring in &self.envs {
+            let pad = len - ring.len();
+            let row = &ring[j.saturating_sub(pad)];
+            proprio.extend_from_slice(&row.proprio);
+            if let Some(x) = &row.extero {
+                extero.extend_from_slice(x);
+            }
+            for (dst, src) in rgb.iter_mut().zip(&row.rgb) {
+                dst.extend_from_slice(src);
+            }
+            present.push(row.present);
+            start.push(j <= pad);
+        }
+        StepObs {
+            proprio: Tensor::from_vec(proprio, template.proprio.shape()),
+            extero: template
+                .extero
+                .as_ref()
+                .map(|x| Tensor::from_vec(extero, x.shape())),
+            rgb: rgb
+                .into_iter()
+                .zip(&template.rgb)
+                .map(|(d, im)| TensorU8::from_vec(d, im.shape()))
+                .collect(),
+            extero_present: present,
+            episode_start: start,
         }
     }
 

@@ -3,7 +3,8 @@
 //!
 //! It keeps the policy's `EpisodeState` (histories reset by the batch's `episode_start` flags),
 //! applies a masking schedule to `extero_present`, times the policy, and can evaluate with a
-//! shorter history K than the model was trained with (see [`PolicyRunner::with_history`]).
+//! shorter history K than the model was trained with (see [`PolicyRunner::with_history`]:
+//! the model's state does it, `EpisodeState::with_history`).
 
 use crate::env::Frames;
 use crate::error::SimError;
@@ -11,7 +12,6 @@ use crate::masking::MaskSchedule;
 use crate::vec_env::{BatchObs, BatchPolicy};
 use crosta_core::{EnvSpec, Tensor, TensorU8};
 use crosta_models::{EpisodeState, ModelError, Policy, StepMode, StepObs};
-use std::collections::VecDeque;
 use std::time::Instant;
 
 /// Errors of running policies in environments: from the simulator or from the model side.
@@ -83,105 +83,12 @@ pub fn step_obs_from_batch(
     })
 }
 
-/// One env's observation at one step (for the shortened-history replay).
-#[derive(Clone, Debug)]
-struct Row {
-    proprio: Vec<f32>,
-    extero: Vec<f32>,
-    rgb: Vec<Vec<u8>>,
-    present: bool,
-}
-
-/// The last K+1 observations of every env, replayed from a cleared state each step.
-#[derive(Clone, Debug)]
-struct HistoryReplay {
-    k: usize,
-    rings: Vec<VecDeque<Row>>,
-}
-
-impl HistoryReplay {
-    fn push(&mut self, obs: &StepObs) {
-        let b = self.rings.len();
-        let p = obs.proprio.dim(1);
-        for (e, ring) in self.rings.iter_mut().enumerate() {
-            if obs.episode_start[e] {
-                ring.clear();
-            }
-            let extero = match &obs.extero {
-                Some(x) => {
-                    let n = x.dim(1);
-                    x.data()[e * n..(e + 1) * n].to_vec()
-                }
-                None => vec![],
-            };
-            let rgb = obs
-                .rgb
-                .iter()
-                .map(|im| {
-                    let n = im.numel() / b;
-                    im.data()[e * n..(e + 1) * n].to_vec()
-                })
-                .collect();
-            ring.push_back(Row {
-                proprio: obs.proprio.data()[e * p..(e + 1) * p].to_vec(),
-                extero,
-                rgb,
-                present: obs.extero_present[e],
-            });
-            if ring.len() > self.k + 1 {
-                ring.pop_front();
-            }
-        }
-    }
-
-    /// Step `j` of a replay of `len` steps: env e's rows are right-aligned (shorter rings are
-    /// padded at the front with their first row, flagged as episode starts until the real one).
-    fn replay_step(&self, template: &StepObs, j: usize, len: usize) -> StepObs {
-        let b = self.rings.len();
-        let mut proprio = Vec::with_capacity(template.proprio.numel());
-        let mut extero = Vec::new();
-        let mut rgb: Vec<Vec<u8>> = template
-            .rgb
-            .iter()
-            .map(|im| Vec::with_capacity(im.numel()))
-            .collect();
-        let mut present = Vec::with_capacity(b);
-        let mut start = Vec::with_capacity(b);
-        for ring in &self.rings {
-            let pad = len - ring.len();
-            let row = &ring[j.saturating_sub(pad)];
-            proprio.extend_from_slice(&row.proprio);
-            extero.extend_from_slice(&row.extero);
-            for (dst, src) in rgb.iter_mut().zip(&row.rgb) {
-                dst.extend_from_slice(src);
-            }
-            present.push(row.present);
-            start.push(j <= pad);
-        }
-        StepObs {
-            proprio: Tensor::from_vec(proprio, template.proprio.shape()),
-            extero: template
-                .extero
-                .as_ref()
-                .map(|x| Tensor::from_vec(extero, x.shape())),
-            rgb: rgb
-                .into_iter()
-                .zip(&template.rgb)
-                .map(|(d, im)| TensorU8::from_vec(d, im.shape()))
-                .collect(),
-            extero_present: present,
-            episode_start: start,
-        }
-    }
-}
-
 /// Drives a [`Policy`] over a batch of environments.
 pub struct PolicyRunner<'p> {
     policy: &'p dyn Policy,
     num_envs: usize,
     state: EpisodeState,
     mask: MaskSchedule,
-    history: Option<HistoryReplay>,
     policy_secs: f64,
     steps: usize,
     error: Option<BridgeError>,
@@ -204,37 +111,25 @@ impl<'p> PolicyRunner<'p> {
             num_envs,
             state: policy.new_state(num_envs).with_mode(mode),
             mask,
-            history: None,
             policy_secs: 0.0,
             steps: 0,
             error: None,
         })
     }
 
-    /// Evaluate with history K instead of the trained k (K < k): each step replays each env's
-    /// last ≤ K+1 observations from a cleared state, so the action at t depends exactly on
-    /// max(0, t−K)..t (the `Policy` window semantics with k = K). The replay steps in
-    /// `Cached` mode, identical to `Exact` for windows this short. K = k is the plain path;
-    /// K > k is an error (the model never saw longer windows).
+    /// Evaluate with history K instead of the trained k (K ≤ k): the model's own
+    /// [`EpisodeState::with_history`], so the action at t depends exactly on max(0, t−K)..t
+    /// (the `Policy` window semantics with k = K). K > k is an error (the model never saw
+    /// longer windows). K < k steps in `Cached` mode (the model replays the K+1 steps through
+    /// its caches: identical to `Exact` for windows this short, and cheaper per step). Call
+    /// before the first action.
     pub fn with_history(mut self, k: usize) -> BridgeResult<Self> {
-        let trained = self.policy.config().history;
-        if k > trained {
-            return Err(invalid(format!(
-                "--history {k} exceeds the history the model was trained with ({trained})"
-            )));
+        let st = std::mem::replace(&mut self.state, self.policy.new_state(self.num_envs));
+        let mut st = st.with_history(k)?;
+        if k < self.policy.config().history {
+            st = st.with_mode(StepMode::Cached);
         }
-        if k < trained {
-            self.state = self
-                .policy
-                .new_state(self.num_envs)
-                .with_mode(StepMode::Cached)
-                .with_bf16_weights(self.state.bf16_weights())
-                .with_int8_weights(self.state.int8_weights());
-            self.history = Some(HistoryReplay {
-                k,
-                rings: vec![VecDeque::new(); self.num_envs],
-            });
-        }
+        self.state = st;
         Ok(self)
     }
 
@@ -266,19 +161,7 @@ impl<'p> PolicyRunner<'p> {
         }
         let present = self.mask.next(&obs.episode_start);
         let step = step_obs_from_batch(spec, obs, &present)?;
-        let y = match &mut self.history {
-            None => self.policy.step(&mut self.state, &step)?,
-            Some(h) => {
-                h.push(&step);
-                let len = h.rings.iter().map(VecDeque::len).max().unwrap_or(1);
-                let mut y = None;
-                for j in 0..len {
-                    let o = h.replay_step(&step, j, len);
-                    y = Some(self.policy.step(&mut self.state, &o)?);
-                }
-                y.expect("replay has at least one step")
-            }
-        };
+        let y = self.policy.step(&mut self.state, &step)?;
         let a = spec.action_dim;
         if y.shape() != [self.num_envs, a] {
             return Err(invalid(format!(
@@ -408,7 +291,7 @@ mod tests {
     }
 
     #[test]
-    fn history_replay_sees_exactly_the_last_k_plus_one_steps() {
+    fn shorter_history_sees_exactly_the_last_k_plus_one_steps() {
         let (k, n) = (1usize, 2usize);
         let mut v = VecEnv::make("planar-peg", &EnvOptions::default(), n, 5).unwrap();
         let p = build_policy(&tiny_config(Arch::Sta), v.spec(), 3).unwrap();
@@ -441,7 +324,7 @@ mod tests {
             };
             assert!(
                 diff(&xs, &xr) < 1e-5,
-                "t {t}: replay differs from reference"
+                "t {t}: shorter history differs from reference"
             );
             if t <= k {
                 assert!(diff(&xs, &xf) < 1e-5, "t {t}: window not truncated yet");

@@ -79,6 +79,7 @@ fn tiny(arch: Arch, history: usize) -> ModelConfig {
         rnn_hidden: 24,
         tcn_kernel: 2,
         temporal_layers: 2,
+        lag_clamp: None,
     }
     .normalized()
 }

@@ -13,9 +13,8 @@
 //! E_R, docs/sta.md §6; column "R"); k ≤ 16 and every other kernel, torch included, are exact.
 
 use crosta_core::attention::{
-    default_lag_clamp, lag_rows, sta_backward_clamped, sta_forward_train_clamped,
-    window_attention_backward, window_attention_forward, KvCache, StaCache, StaStepConfig,
-    StaStrategy,
+    sta_backward, sta_forward, window_attention_backward, window_attention_forward, History,
+    KvCache, StaCache, StaInputs, StaStepConfig, StaStrategy,
 };
 use crosta_core::Tensor;
 use serde::Serialize;
@@ -146,6 +145,12 @@ fn step_rows(b: usize, k: usize, budget: f64, rows: &mut Vec<Row>) {
         } else {
             k
         };
+        let history = if strategy == StaStrategy::Prefix {
+            History::with_default_lags(k)
+        } else {
+            History::exact(hist)
+        };
+        let clamp = history.lag_clamp();
         let cfg = StaStepConfig {
             batch: b,
             heads: H,
@@ -154,16 +159,11 @@ fn step_rows(b: usize, k: usize, budget: f64, rows: &mut Vec<Row>) {
             dk: DH,
             ds: DH,
             dv: DH,
-            history: hist,
+            history,
             strategy,
         };
-        let clamp = if strategy == StaStrategy::Prefix {
-            default_lag_clamp(k)
-        } else {
-            None
-        };
-        let e = rand(&[H, lag_rows(hist, clamp), N, DH], 5);
-        let mut cache = StaCache::with_lag_clamp(cfg, &e, clamp);
+        let e = rand(&[H, history.lag_rows(), N, DH], 5);
+        let mut cache = StaCache::new(cfg, &e);
         for _ in 0..=k {
             cache.step(&q, &kk, &s, &v);
         }
@@ -206,16 +206,16 @@ fn train_rows(b: usize, k: usize, t: usize, budget: f64, rows: &mut Vec<Row>) {
     let q = rand(&[b, H, t, M, DH], 11);
     let kk = rand(&[b, H, t, N, DH], 12);
     let s = rand(&[b, H, t, N, DH], 13);
-    let clamp = default_lag_clamp(k);
-    let e = rand(&[H, lag_rows(k, clamp), N, DH], 14);
+    let history = History::with_default_lags(k);
+    let clamp = history.lag_clamp();
+    let e = rand(&[H, history.lag_rows(), N, DH], 14);
     let v = rand(&[b, H, t, N, DH], 15);
     let w = rand(&[b, H, t, M, DH], 16);
+    let x = StaInputs::new(&q, &kk, &s, &e, &v);
     let us = time_us(
         || {
-            let (_, saved) = sta_forward_train_clamped(&q, &kk, &s, &e, &v, k, clamp);
-            drop(sta_backward_clamped(
-                &q, &kk, &s, &e, &v, k, clamp, &saved, &w,
-            ));
+            let (_, saved) = sta_forward(x, &history);
+            drop(sta_backward(x, &history, &saved, &w));
         },
         budget,
         200,

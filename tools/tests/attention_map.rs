@@ -29,6 +29,7 @@ fn tiny(arch: Arch) -> ModelConfig {
         rnn_hidden: 16,
         tcn_kernel: 2,
         temporal_layers: 2,
+        lag_clamp: None,
     }
     .normalized()
 }

@@ -3,8 +3,8 @@
 
 use crate::graph::{BackwardOp, Graph, Var};
 use crosta_core::attention::{
-    from_heads, sta_backward_clamped, sta_forward_clamped, sta_forward_train_clamped, to_heads,
-    window_attention_backward, window_attention_forward, StaSaved,
+    from_heads, sta_backward, sta_forward, to_heads, window_attention_backward,
+    window_attention_forward, History, StaInputs, StaSaved,
 };
 use crosta_core::Tensor;
 
@@ -62,8 +62,7 @@ fn input_grads(tm: &Option<TokenMajor>, grads: Vec<Tensor>, needs: &[bool]) -> V
 }
 
 struct StaBackward {
-    history: usize,
-    lag_clamp: Option<usize>,
+    history: History,
     saved: StaSaved,
     tokens: Option<TokenMajor>,
 }
@@ -80,17 +79,8 @@ impl BackwardOp for StaBackward {
         needs: &[bool],
     ) -> Vec<Option<Tensor>> {
         let (x, go) = kernel_inputs(&self.tokens, inputs, grad_out);
-        let g = sta_backward_clamped(
-            x[0],
-            x[1],
-            x[2],
-            x[3],
-            x[4],
-            self.history,
-            self.lag_clamp,
-            &self.saved,
-            &go,
-        );
+        let x = StaInputs::new(x[0], x[1], x[2], x[3], x[4]);
+        let g = sta_backward(x, &self.history, &self.saved, &go);
         input_grads(&self.tokens, vec![g.dq, g.dk, g.ds, g.de, g.dv], needs)
     }
 }
@@ -123,39 +113,35 @@ impl BackwardOp for WindowBackward {
 }
 
 impl Graph {
-    /// [`Graph::sta_clamped`] on token-major activations: q `[B,T,M,H·dk]`, k `[B,T,N,H·dk]`,
+    /// [`Graph::sta`] on token-major activations: q `[B,T,M,H·dk]`, keys `[B,T,N,H·dk]`,
     /// s `[B,T,N,H·ds]`, v `[B,T,N,H·dv]` (e stays `[H,L,N,ds]`) → `[B,T,M,H·dv]`. The head
     /// split and merge happen inside the op, so the model needs no reshape/permute nodes.
     #[allow(clippy::too_many_arguments)]
     pub fn sta_tokens(
         &self,
         q: Var,
-        k: Var,
+        keys: Var,
         s: Var,
         e: Var,
         v: Var,
         heads: usize,
-        history: usize,
-        lag_clamp: Option<usize>,
+        history: &History,
     ) -> Var {
-        let inputs = [q, k, s, e, v];
+        let inputs = [q, keys, s, e, v];
         let values: Vec<_> = inputs.iter().map(|&x| self.value(x)).collect();
         let refs: Vec<&Tensor> = values.iter().map(|v| &**v).collect();
         let tm = TokenMajor::new(heads, &refs, &[true, true, true, false, true]);
         let x: Vec<&Tensor> = (0..5).map(|i| tm.input(&refs, i)).collect();
-        if self.is_inference() || !inputs.iter().any(|&x| self.requires_grad(x)) {
-            let out = sta_forward_clamped(x[0], x[1], x[2], x[3], x[4], history, lag_clamp);
-            return self.constant_like(&inputs, from_heads(&out));
-        }
-        let (out, saved) =
-            sta_forward_train_clamped(x[0], x[1], x[2], x[3], x[4], history, lag_clamp);
+        let (out, saved) = sta_forward(StaInputs::new(x[0], x[1], x[2], x[3], x[4]), history);
         let out = from_heads(&out);
+        if self.is_inference() || !inputs.iter().any(|&x| self.requires_grad(x)) {
+            return self.constant_like(&inputs, out);
+        }
         self.apply(
             &inputs,
             out,
             StaBackward {
-                history,
-                lag_clamp,
+                history: *history,
                 saved,
                 tokens: Some(tm),
             },
@@ -190,45 +176,24 @@ impl Graph {
         )
     }
 
-    /// STA (paper eq. 2, docs/sta.md §2) over a sequence: q `[B,H,T,M,dk]`, k `[B,H,T,N,dk]`,
-    /// s `[B,H,T,N,ds]`, lag embeddings e `[H,k+1,N,ds]`, v `[B,H,T,N,dv]` → `[B,H,T,M,dv]`.
-    pub fn sta(&self, q: Var, k: Var, s: Var, e: Var, v: Var, history: usize) -> Var {
-        self.sta_clamped(q, k, s, e, v, history, None)
-    }
-
-    /// [`Graph::sta`] with a lag clamp R (docs/sta.md §6): lags ≥ R share E_R, so e needs only
-    /// min(R,k)+1 rows (`crosta_core::attention::lag_rows`); `None` is the exact formula.
-    /// Matches `StaCache::with_lag_clamp` in step mode (training and inference agree).
-    #[allow(clippy::too_many_arguments)]
-    pub fn sta_clamped(
-        &self,
-        q: Var,
-        k: Var,
-        s: Var,
-        e: Var,
-        v: Var,
-        history: usize,
-        lag_clamp: Option<usize>,
-    ) -> Var {
-        let (qv, kv, sv, ev, vv) = (
-            self.value(q),
-            self.value(k),
-            self.value(s),
-            self.value(e),
-            self.value(v),
-        );
-        let inputs = [q, k, s, e, v];
+    /// STA (paper eq. 2, docs/sta.md §2) over a sequence: q `[B,H,T,M,dk]`, keys
+    /// `[B,H,T,N,dk]`, s `[B,H,T,N,ds]`, lag embeddings e `[H,L,N,ds]` (L ≥
+    /// `history.lag_rows()`), v `[B,H,T,N,dv]` → `[B,H,T,M,dv]`. `history` sets the window and
+    /// the lag plan (exact, or clamped at R: docs/sta.md §6), the same value `StaCache` steps
+    /// with, so training and inference agree.
+    pub fn sta(&self, q: Var, keys: Var, s: Var, e: Var, v: Var, history: &History) -> Var {
+        let values = [q, keys, s, e, v].map(|x| self.value(x));
+        let inputs = [q, keys, s, e, v];
+        let x = StaInputs::new(&values[0], &values[1], &values[2], &values[3], &values[4]);
+        let (out, saved) = sta_forward(x, history);
         if self.is_inference() || !inputs.iter().any(|&x| self.requires_grad(x)) {
-            let out = sta_forward_clamped(&qv, &kv, &sv, &ev, &vv, history, lag_clamp);
             return self.constant_like(&inputs, out);
         }
-        let (out, saved) = sta_forward_train_clamped(&qv, &kv, &sv, &ev, &vv, history, lag_clamp);
         self.apply(
             &inputs,
             out,
             StaBackward {
-                history,
-                lag_clamp,
+                history: *history,
                 saved,
                 tokens: None,
             },
@@ -295,17 +260,12 @@ impl BackwardOp for NoGrad {
 #[cfg(test)]
 mod tests {
     use crate::{assert_gradcheck, Graph};
-    use crosta_core::attention::sta_naive;
+    use crosta_core::attention::{sta_naive, History, StaInputs};
+    use crosta_core::testing::rand;
     use crosta_core::Tensor;
 
-    fn rand(shape: &[usize], seed: u64) -> Tensor {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(99);
-        Tensor::from_fn(shape, |_| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
+    fn at(x: &[Tensor; 5]) -> StaInputs<'_> {
+        StaInputs::new(&x[0], &x[1], &x[2], &x[3], &x[4])
     }
 
     #[test]
@@ -323,7 +283,9 @@ mod tests {
                 rand(&[h, k + 1, n, ds], 4),
                 rand(&[b, h, t, n, dv], 5),
             ];
-            assert_gradcheck(&xs, |g, v| g.sta(v[0], v[1], v[2], v[3], v[4], k));
+            assert_gradcheck(&xs, |g, v| {
+                g.sta(v[0], v[1], v[2], v[3], v[4], &History::exact(k))
+            });
         }
     }
 
@@ -338,12 +300,12 @@ mod tests {
         ];
         let g = Graph::new();
         let v: Vec<_> = xs.iter().map(|x| g.variable(x.clone())).collect();
-        let out = g.value(g.sta(v[0], v[1], v[2], v[3], v[4], 2));
-        let want = sta_naive(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], 2);
+        let out = g.value(g.sta(v[0], v[1], v[2], v[3], v[4], &History::exact(2)));
+        let want = sta_naive(at(&xs), &History::exact(2));
         assert!(out.max_abs_diff(&want) < 1e-5);
         let gi = Graph::inference();
         let vi: Vec<_> = xs.iter().map(|x| gi.constant(x.clone())).collect();
-        let oi = gi.value(gi.sta(vi[0], vi[1], vi[2], vi[3], vi[4], 2));
+        let oi = gi.value(gi.sta(vi[0], vi[1], vi[2], vi[3], vi[4], &History::exact(2)));
         assert!(oi.max_abs_diff(&want) < 1e-5);
     }
 
@@ -358,22 +320,12 @@ mod tests {
             rand(&[h, r + 1, n, ds], 34),
             rand(&[b, h, t, n, dv], 35),
         ];
-        assert_gradcheck(&xs, |g, v| {
-            g.sta_clamped(v[0], v[1], v[2], v[3], v[4], k, Some(r))
-        });
+        let hist = History::clamped(k, r);
+        assert_gradcheck(&xs, |g, v| g.sta(v[0], v[1], v[2], v[3], v[4], &hist));
         let g = Graph::new();
         let v: Vec<_> = xs.iter().map(|x| g.variable(x.clone())).collect();
-        let out = g.value(g.sta_clamped(v[0], v[1], v[2], v[3], v[4], k, Some(r)));
-        let want = crosta_core::attention::sta_naive_general(
-            &xs[0],
-            &xs[1],
-            &xs[2],
-            &xs[3],
-            &xs[4],
-            Some(k),
-            r,
-            k,
-        );
+        let out = g.value(g.sta(v[0], v[1], v[2], v[3], v[4], &hist));
+        let want = crosta_core::attention::sta_naive_general(at(&xs), Some(k), r, k);
         assert!(out.max_abs_diff(&want) < 1e-5);
     }
 
@@ -403,7 +355,8 @@ mod tests {
             &[(2, 2, 4, 2, 3, 2, 1, None), (1, 2, 6, 2, 2, 2, 4, Some(2))]
         {
             let d = h * dh;
-            let lags = clamp.map_or(k, |r: usize| r.min(k)) + 1;
+            let hist = History::new(k, clamp);
+            let lags = hist.lag_rows();
             let xs = [
                 rand(&[b, t, m, d], 41),
                 rand(&[b, t, n, d], 42),
@@ -412,13 +365,13 @@ mod tests {
                 rand(&[b, t, n, d], 45),
             ];
             assert_gradcheck(&xs, |g, v| {
-                g.sta_tokens(v[0], v[1], v[2], v[3], v[4], h, k, clamp)
+                g.sta_tokens(v[0], v[1], v[2], v[3], v[4], h, &hist)
             });
             let g = Graph::new();
             let v: Vec<_> = xs.iter().map(|x| g.variable(x.clone())).collect();
-            let got = g.value(g.sta_tokens(v[0], v[1], v[2], v[3], v[4], h, k, clamp));
+            let got = g.value(g.sta_tokens(v[0], v[1], v[2], v[3], v[4], h, &hist));
             let hm = |i: usize| g.constant(to_heads(&xs[i], h));
-            let want = g.value(g.sta_clamped(hm(0), hm(1), hm(2), v[3], hm(4), k, clamp));
+            let want = g.value(g.sta(hm(0), hm(1), hm(2), v[3], hm(4), &hist));
             assert!(got.max_abs_diff(&from_heads(&want)) < 1e-6);
             let ys = [
                 rand(&[b, t, m, d], 51),

@@ -1,11 +1,11 @@
 //! STA in sequence (training) mode: the f64 naive oracle, the paper form, and the fused
 //! reassociated (prefix) form with its backward pass — no [T,T,N,N] tensor is ever built.
 
+use super::history::{shifted, History};
 use super::kernels::{
     add_into, axpy, dot, gemm_nn, gemm_nn_sum, gemm_nt, gemm_tn, go_parallel, multiversion, simd,
     softmax_rows, softmax_rows_backward,
 };
-use super::sta_scale;
 use crate::tensor::zeroed_vec;
 use crate::Tensor;
 use rayon::prelude::*;
@@ -201,36 +201,26 @@ fn to64(t: &Tensor) -> Vec<f64> {
     t.data().iter().map(|&x| x as f64).collect()
 }
 
-/// The naive oracle for windowed STA with history `k` (E `[H,k+1,N,ds]`), f64 inside.
-pub fn sta_naive(
-    q: &Tensor,
-    k: &Tensor,
-    s: &Tensor,
-    e: &Tensor,
-    v: &Tensor,
-    history: usize,
-) -> Tensor {
-    sta_naive_general(q, k, s, e, v, Some(history), history, history)
+/// The naive oracle for windowed STA with `history` (its window, lag plan and normalizer),
+/// f64 inside.
+pub fn sta_naive(x: StaInputs, history: &History) -> Tensor {
+    sta_naive_general(x, Some(history.k), history.max_lag(), history.k)
 }
 
 /// The general naive oracle: `window` (None = unbounded), lag embeddings clamped at
 /// `lag_clamp` (lags ≥ R share E_R), normalizer 1/√(dk·ds·max(norm_k,1)).
-#[allow(clippy::too_many_arguments)]
 pub fn sta_naive_general(
-    q: &Tensor,
-    k: &Tensor,
-    s: &Tensor,
-    e: &Tensor,
-    v: &Tensor,
+    x: StaInputs,
     window: Option<usize>,
     lag_clamp: usize,
     norm_k: usize,
 ) -> Tensor {
-    let d = StaDims::read("sta_naive", q, k, s, e, v, lag_clamp + 1);
+    let StaInputs { q, keys, s, e, v } = x;
+    let d = StaDims::read("sta_naive", q, keys, s, e, v, lag_clamp + 1);
     let out = sta_naive_f64(
         &d,
         &to64(q),
-        &to64(k),
+        &to64(keys),
         &to64(s),
         &to64(e),
         &to64(v),
@@ -304,14 +294,6 @@ fn scores_a(d: &StaDims, x: &Bh) -> Vec<f32> {
         );
     }
     a
-}
-
-/// S_t = s_t + E_j into `out` `[N, ds]`.
-#[inline(always)]
-pub(crate) fn shifted(out: &mut [f32], s_t: &[f32], e_j: &[f32]) {
-    for ((o, &a), &b) in out.iter_mut().zip(s_t).zip(e_j) {
-        *o = a + b;
-    }
 }
 
 // Paper form for one (b,h): score_t = Σ_τ A_τ (S_τ S_tᵀ).
@@ -630,23 +612,16 @@ fn flops(d: &StaDims, hist: usize) -> usize {
     d.b * d.h * d.t * (hist.min(d.t) + 2) * d.m * d.n * (d.ds + d.dk)
 }
 
-/// Paper-form STA over a sequence (history `k`, E `[H,k+1,N,ds]`): Σ_τ (Q_τK_τᵀ)(S_τS_tᵀ).
-pub fn sta_paper(
-    q: &Tensor,
-    k: &Tensor,
-    s: &Tensor,
-    e: &Tensor,
-    v: &Tensor,
-    history: usize,
-) -> Tensor {
-    let d = StaDims::read("sta_paper", q, k, s, e, v, history + 1);
-    let scale = sta_scale(d.dk, d.ds, history);
+/// Paper-form STA over a sequence (exact lags, history `k`, E `[H,≥k+1,N,ds]`):
+/// Σ_τ (Q_τK_τᵀ)(S_τS_tᵀ).
+pub fn sta_paper(x: StaInputs, k: usize) -> Tensor {
+    let history = History::exact(k);
+    let d = x.dims("sta_paper", &history);
+    let scale = history.scale(d.dk, d.ds);
     let mut out = vec![0.0f32; d.b * d.h * d.t * d.m * d.dv];
     let chunk = (d.t * d.m * d.dv).max(1);
-    let f = |i: usize, o: &mut [f32]| {
-        simd(|| paper_bh(&d, history, scale, &bh_slices(&d, i, q, k, s, e, v), o))
-    };
-    if go_parallel(d.b * d.h, flops(&d, history) * 2) {
+    let f = |i: usize, o: &mut [f32]| simd(|| paper_bh(&d, k, scale, &x.bh(&d, i), o));
+    if go_parallel(d.b * d.h, flops(&d, k) * 2) {
         out.par_chunks_mut(chunk)
             .enumerate()
             .for_each(|(i, o)| f(i, o));
@@ -656,39 +631,58 @@ pub fn sta_paper(
     Tensor::from_vec(out, &[d.b, d.h, d.t, d.m, d.dv])
 }
 
-/// Reassociated (prefix-form) STA forward over a sequence, keeping what the backward needs.
-pub fn sta_forward_train(
-    q: &Tensor,
-    k: &Tensor,
-    s: &Tensor,
-    e: &Tensor,
-    v: &Tensor,
-    history: usize,
-) -> (Tensor, StaSaved) {
-    sta_forward_train_clamped(q, k, s, e, v, history, None)
+/// The five inputs of one STA call: q `[B,H,T,M,dk]`, keys `[B,H,T,N,dk]`, s `[B,H,T,N,ds]`,
+/// lag embeddings e `[H,L,N,ds]` (L ≥ [`History::lag_rows`]), v `[B,H,T,N,dv]`.
+#[derive(Clone, Copy, Debug)]
+pub struct StaInputs<'a> {
+    /// Queries Q.
+    pub q: &'a Tensor,
+    /// Keys K.
+    pub keys: &'a Tensor,
+    /// State projections s.
+    pub s: &'a Tensor,
+    /// Lag embeddings E.
+    pub e: &'a Tensor,
+    /// Values V.
+    pub v: &'a Tensor,
 }
 
-/// Individually embedded lags for history `k` and clamp R: min(R, k+1) (None: k+1).
-fn lag_split(history: usize, lag_clamp: Option<usize>) -> usize {
-    lag_clamp.unwrap_or(history + 1).min(history + 1)
+impl<'a> StaInputs<'a> {
+    /// The inputs in paper order (q, keys, s, e, v).
+    pub fn new(
+        q: &'a Tensor,
+        keys: &'a Tensor,
+        s: &'a Tensor,
+        e: &'a Tensor,
+        v: &'a Tensor,
+    ) -> StaInputs<'a> {
+        StaInputs { q, keys, s, e, v }
+    }
+
+    fn dims(&self, op: &str, history: &History) -> StaDims {
+        StaDims::read(
+            op,
+            self.q,
+            self.keys,
+            self.s,
+            self.e,
+            self.v,
+            history.lag_rows(),
+        )
+    }
+
+    fn bh(&self, d: &StaDims, i: usize) -> Bh<'a> {
+        bh_slices(d, i, self.q, self.keys, self.s, self.e, self.v)
+    }
 }
 
-/// [`sta_forward_train`] with a lag clamp: lags ≥ R share E_R (E needs
-/// [`crate::attention::lag_rows`] = min(R,k)+1 rows); `None` or R ≥ k is the exact formula.
-/// Oracle: `sta_naive_general(.., Some(k), R, k)`. Same math as `StaCache::with_lag_clamp`.
-pub fn sta_forward_train_clamped(
-    q: &Tensor,
-    k: &Tensor,
-    s: &Tensor,
-    e: &Tensor,
-    v: &Tensor,
-    history: usize,
-    lag_clamp: Option<usize>,
-) -> (Tensor, StaSaved) {
-    let rows = super::sta_step::lag_rows(history, lag_clamp);
-    let rc = lag_split(history, lag_clamp);
-    let d = StaDims::read("sta_forward", q, k, s, e, v, rows);
-    let scale = sta_scale(d.dk, d.ds, history);
+/// Reassociated (prefix-form) STA forward over a sequence — the default implementation —
+/// returning the output `[B,H,T,M,dv]` and what [`sta_backward`] needs. `history` sets the
+/// window and the lag plan (oracle: [`sta_naive`] with the same history).
+pub fn sta_forward(x: StaInputs, history: &History) -> (Tensor, StaSaved) {
+    let d = x.dims("sta_forward", history);
+    let (hist, rc) = (history.k, history.own_lags());
+    let scale = history.scale(d.dk, d.ds);
     let bh = d.b * d.h;
     let mut out = vec![0.0f32; bh * d.t * d.m * d.dv];
     let mut c = vec![0.0f32; bh * d.t * d.m * d.ds];
@@ -699,20 +693,9 @@ pub fn sta_forward_train_clamped(
         (d.t * d.m * d.n).max(1),
     );
     let f = |i: usize, o: &mut [f32], cb: &mut [f32], pb: &mut [f32]| {
-        simd(|| {
-            prefix_fwd_bh(
-                &d,
-                history,
-                rc,
-                scale,
-                &bh_slices(&d, i, q, k, s, e, v),
-                o,
-                cb,
-                pb,
-            )
-        })
+        simd(|| prefix_fwd_bh(&d, hist, rc, scale, &x.bh(&d, i), o, cb, pb))
     };
-    if go_parallel(bh, flops(&d, history)) {
+    if go_parallel(bh, flops(&d, hist)) {
         out.par_chunks_mut(co)
             .zip(c.par_chunks_mut(cc))
             .zip(prob.par_chunks_mut(cp))
@@ -731,62 +714,18 @@ pub fn sta_forward_train_clamped(
     )
 }
 
-/// Reassociated (prefix-form) STA forward over a sequence — the default implementation.
-pub fn sta_forward(
-    q: &Tensor,
-    k: &Tensor,
-    s: &Tensor,
-    e: &Tensor,
-    v: &Tensor,
-    history: usize,
-) -> Tensor {
-    sta_forward_train(q, k, s, e, v, history).0
-}
-
-/// [`sta_forward`] with a lag clamp (see [`sta_forward_train_clamped`]).
-pub fn sta_forward_clamped(
-    q: &Tensor,
-    k: &Tensor,
-    s: &Tensor,
-    e: &Tensor,
-    v: &Tensor,
-    history: usize,
-    lag_clamp: Option<usize>,
-) -> Tensor {
-    sta_forward_train_clamped(q, k, s, e, v, history, lag_clamp).0
-}
-
-/// Backward of [`sta_forward_train`]: gradients for q, k, s, e, v given dL/dout `[B,H,T,M,dv]`.
-#[allow(clippy::too_many_arguments)]
-pub fn sta_backward(
-    q: &Tensor,
-    k: &Tensor,
-    s: &Tensor,
-    e: &Tensor,
-    v: &Tensor,
-    history: usize,
-    saved: &StaSaved,
-    dout: &Tensor,
-) -> StaGrads {
-    sta_backward_clamped(q, k, s, e, v, history, None, saved, dout)
-}
-
-/// Backward of [`sta_forward_train_clamped`] (same `lag_clamp`); dE rows past min(R,k) are 0.
-#[allow(clippy::too_many_arguments)]
-pub fn sta_backward_clamped(
-    q: &Tensor,
-    k: &Tensor,
-    s: &Tensor,
-    e: &Tensor,
-    v: &Tensor,
-    history: usize,
-    lag_clamp: Option<usize>,
-    saved: &StaSaved,
-    dout: &Tensor,
-) -> StaGrads {
-    let rows = super::sta_step::lag_rows(history, lag_clamp);
-    let rc = lag_split(history, lag_clamp);
-    let d = StaDims::read("sta_backward", q, k, s, e, v, rows);
+/// Backward of [`sta_forward`] (same inputs and history): gradients for q, keys, s, e, v
+/// given dL/dout `[B,H,T,M,dv]`; dE rows past [`History::max_lag`] are 0.
+pub fn sta_backward(x: StaInputs, history: &History, saved: &StaSaved, dout: &Tensor) -> StaGrads {
+    let StaInputs {
+        q,
+        keys: k,
+        s,
+        e,
+        v,
+    } = x;
+    let (hist, rc) = (history.k, history.own_lags());
+    let d = x.dims("sta_backward", history);
     assert_eq!(
         dout.shape(),
         &[d.b, d.h, d.t, d.m, d.dv],
@@ -794,7 +733,7 @@ pub fn sta_backward_clamped(
         dout.shape(),
         q.shape()
     );
-    let scale = sta_scale(d.dk, d.ds, history);
+    let scale = history.scale(d.dk, d.ds);
     let bh = d.b * d.h;
     let mut dq = zeroed_vec(q.numel());
     let mut dk = zeroed_vec(k.numel());
@@ -814,10 +753,10 @@ pub fn sta_backward_clamped(
         simd(|| {
             prefix_bwd_bh(
                 &d,
-                history,
+                hist,
                 rc,
                 scale,
-                &bh_slices(&d, i, q, k, s, e, v),
+                &x.bh(&d, i),
                 &saved.c[i * cc..(i + 1) * cc],
                 &saved.prob[i * cp..(i + 1) * cp],
                 &dout.data()[i * co..(i + 1) * co],
@@ -826,7 +765,7 @@ pub fn sta_backward_clamped(
             )
         })
     };
-    let de = if go_parallel(bh, 2 * flops(&d, history)) {
+    let de = if go_parallel(bh, 2 * flops(&d, hist)) {
         let min_len = (bh / (2 * crate::threads::num_threads())).max(1);
         dq.par_chunks_mut(cq)
             .zip(dk.par_chunks_mut(ck))
@@ -893,6 +832,11 @@ mod tests {
     use super::*;
     use crate::attention::testutil::{rand, rel_err};
 
+    /// The five tensors of [`inputs`] as [`StaInputs`].
+    fn at(x: &[Tensor; 5]) -> StaInputs<'_> {
+        StaInputs::new(&x[0], &x[1], &x[2], &x[3], &x[4])
+    }
+
     pub(crate) fn inputs(
         b: usize,
         h: usize,
@@ -933,10 +877,10 @@ mod tests {
     fn naive_paper_prefix_agree() {
         for (ci, &(b, h, t, m, n, dk, ds, k)) in cases().iter().enumerate() {
             let dv = [3, 8, 16][ci % 3];
-            let [q, kk, s, e, v] = inputs(b, h, t, m, n, dk, ds, dv, k + 1, 10 * ci as u64);
-            let oracle = sta_naive(&q, &kk, &s, &e, &v, k);
-            let paper = sta_paper(&q, &kk, &s, &e, &v, k);
-            let prefix = sta_forward(&q, &kk, &s, &e, &v, k);
+            let xs = inputs(b, h, t, m, n, dk, ds, dv, k + 1, 10 * ci as u64);
+            let oracle = sta_naive(at(&xs), &History::exact(k));
+            let paper = sta_paper(at(&xs), k);
+            let prefix = sta_forward(at(&xs), &History::exact(k)).0;
             let (rp, rx) = (rel_err(&paper, &oracle), rel_err(&prefix, &oracle));
             assert!(
                 rp <= 1e-5 && rx <= 1e-5,
@@ -962,26 +906,19 @@ mod tests {
         .enumerate()
         {
             let rows = r.min(k) + 1 + extra;
-            let [q, kk, s, e, v] = inputs(b, h, t, m, n, dk, ds, dv, rows, 40 + ci as u64);
-            let oracle = sta_naive_general(&q, &kk, &s, &e, &v, Some(k), r, k);
-            let got = sta_forward_clamped(&q, &kk, &s, &e, &v, k, Some(r));
+            let xs = inputs(b, h, t, m, n, dk, ds, dv, rows, 40 + ci as u64);
+            let oracle = sta_naive_general(at(&xs), Some(k), r, k);
+            let got = sta_forward(at(&xs), &History::clamped(k, r)).0;
             let err = rel_err(&got, &oracle);
             assert!(err <= 1e-5, "case {ci}: clamped vs oracle {err:e}");
         }
-        // k ≤ 16: the default clamp is none, the exact formula.
-        assert_eq!(crate::attention::default_lag_clamp(16), None);
-        assert_eq!(crate::attention::default_lag_clamp(17), Some(16));
-        let [q, kk, s, e, v] = inputs(1, 2, 20, 3, 4, 4, 4, 3, 16, 5);
-        let got = sta_forward_clamped(
-            &q,
-            &kk,
-            &s,
-            &e,
-            &v,
-            15,
-            crate::attention::default_lag_clamp(15),
-        );
-        assert!(rel_err(&got, &sta_naive(&q, &kk, &s, &e, &v, 15)) <= 1e-5);
+        // k ≤ 16: the default plan is exact; the clamped oracle agrees with the exact one.
+        let xs = inputs(1, 2, 20, 3, 4, 4, 4, 3, 16, 5);
+        let got = sta_forward(at(&xs), &History::with_default_lags(15)).0;
+        assert!(rel_err(&got, &sta_naive(at(&xs), &History::exact(15))) <= 1e-5);
+        let clamped = History::clamped(15, 4);
+        let got = sta_forward(at(&xs), &clamped).0;
+        assert!(rel_err(&got, &sta_naive(at(&xs), &clamped)) <= 1e-5);
     }
 
     /// The clamped backward equals central differences of the clamped f64 oracle.
@@ -993,19 +930,9 @@ mod tests {
         ] {
             let xs = inputs(b, h, t, m, n, dk, ds, dv, r + 1, 17);
             let w = rand(&[b, h, t, m, dv], 78);
-            let (_, saved) =
-                sta_forward_train_clamped(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], k, Some(r));
-            let g = sta_backward_clamped(
-                &xs[0],
-                &xs[1],
-                &xs[2],
-                &xs[3],
-                &xs[4],
-                k,
-                Some(r),
-                &saved,
-                &w,
-            );
+            let history = History::clamped(k, r);
+            let (_, saved) = sta_forward(at(&xs), &history);
+            let g = sta_backward(at(&xs), &history, &saved, &w);
             let an = [&g.dq, &g.dk, &g.ds, &g.de, &g.dv];
             let d = StaDims::read("t", &xs[0], &xs[1], &xs[2], &xs[3], &xs[4], r + 1);
             let mut x64: Vec<Vec<f64>> = xs.iter().map(to64).collect();
@@ -1046,17 +973,17 @@ mod tests {
 
     #[test]
     fn unbounded_oracle_equals_windowed_when_window_covers_episode() {
-        let [q, kk, s, e, v] = inputs(2, 1, 6, 3, 8, 8, 8, 8, 7, 99);
-        let a = sta_naive(&q, &kk, &s, &e, &v, 6);
-        let b = sta_naive_general(&q, &kk, &s, &e, &v, None, 6, 6);
+        let xs = inputs(2, 1, 6, 3, 8, 8, 8, 8, 7, 99);
+        let a = sta_naive(at(&xs), &History::exact(6));
+        let b = sta_naive_general(at(&xs), None, 6, 6);
         assert!(rel_err(&a, &b) < 1e-6);
     }
 
     #[test]
     #[should_panic(expected = "sta_forward")]
     fn shape_mismatch_panics_with_op_name() {
-        let [q, kk, s, e, v] = inputs(1, 1, 3, 2, 3, 4, 4, 4, 2, 1);
-        sta_forward(&q, &kk, &s, &e, &v, 3);
+        let xs = inputs(1, 1, 3, 2, 3, 4, 4, 4, 2, 1);
+        sta_forward(at(&xs), &History::exact(3));
     }
 
     /// The fused backward equals central differences of the f64 naive oracle.
@@ -1069,8 +996,9 @@ mod tests {
         ] {
             let xs = inputs(b, h, t, m, n, dk, ds, dv, k + 1, 7);
             let w = rand(&[b, h, t, m, dv], 77);
-            let (_, saved) = sta_forward_train(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], k);
-            let g = sta_backward(&xs[0], &xs[1], &xs[2], &xs[3], &xs[4], k, &saved, &w);
+            let history = History::exact(k);
+            let (_, saved) = sta_forward(at(&xs), &history);
+            let g = sta_backward(at(&xs), &history, &saved, &w);
             let an = [&g.dq, &g.dk, &g.ds, &g.de, &g.dv];
             let d = StaDims::read("t", &xs[0], &xs[1], &xs[2], &xs[3], &xs[4], k + 1);
             let mut x64: Vec<Vec<f64>> = xs.iter().map(to64).collect();

@@ -7,16 +7,16 @@
 //! multiplies E_R — constant memory, O(R) lag work per step. While t ≤ R it equals windowed STA
 //! with k = R exactly; the normalizer is 1/√(dk·ds·max(R,1)).
 //!
-//! Lag clamp for long windows ([`StaCache::with_lag_clamp`], default [`default_lag_clamp`]:
-//! R = 16 when k > 16): lags ≥ R share E_R, and Σ_{j=R..k} A_{t−j} is a sliding-window sum
-//! (add A_{t−R}, subtract A_{t−k−1}), so a Prefix step costs O(R·M·N·ds) for any k. E then
-//! needs only R+1 rows ([`lag_rows`]). k ≤ R is the paper's formula exactly. The sequence
-//! kernels take the same clamp (`sta::sta_forward_train_clamped`), so training and inference agree.
+//! Lag clamp for long windows (a [`History`] with `LagPlan::Clamped(R)`; the default plan
+//! [`History::with_default_lags`] clamps at R = 16 when k > 16): lags ≥ R share E_R, and
+//! Σ_{j=R..k} A_{t−j} is a sliding-window sum (add A_{t−R}, subtract A_{t−k−1}), so a Prefix
+//! step costs O(R·M·N·ds) for any k. E then needs only R+1 rows ([`History::lag_rows`]).
+//! k ≤ R is the paper's formula exactly. The sequence kernels read the same [`History`]
+//! (`sta::sta_forward`), so training and inference agree.
 
 use super::fast::{gemm, gemm_segs, softmax_scaled, transpose, Seg};
+use super::history::{shifted, History};
 use super::kernels::{gemm_nn, gemm_nt, go_parallel, multiversion, simd, softmax_rows};
-use super::sta::shifted;
-use super::sta_scale;
 use crate::Tensor;
 use rayon::prelude::*;
 
@@ -50,37 +50,10 @@ pub struct StaStepConfig {
     pub ds: usize,
     /// Value width.
     pub dv: usize,
-    /// History length k (for `Unbounded`: the lag clamp R).
-    pub history: usize,
+    /// History k and lag plan (for `Unbounded`: k is the lag clamp R, the plan is ignored).
+    pub history: History,
     /// The cache strategy.
     pub strategy: StaStrategy,
-}
-
-/// The default lag clamp for a history of `k` steps: `Some(16)` when k > 16, else `None`
-/// (k ≤ 16 keeps the paper's formula exactly; docs/sta.md §6).
-pub fn default_lag_clamp(k: usize) -> Option<usize> {
-    (k > DEFAULT_LAG_CLAMP).then_some(DEFAULT_LAG_CLAMP)
-}
-
-/// The lag clamp R that [`default_lag_clamp`] uses for long histories.
-pub const DEFAULT_LAG_CLAMP: usize = 16;
-
-/// Rows the lag embedding E must have (its axis 1) for history `k` and clamp `lag_clamp`:
-/// min(R, k) + 1 — i.e. k+1 unclamped, R+1 when lags ≥ R share E_R. More rows are accepted
-/// (only the first ones are read; their gradients are zero in sequence mode).
-pub fn lag_rows(k: usize, lag_clamp: Option<usize>) -> usize {
-    lag_clamp.map_or(k, |r| r.min(k)) + 1
-}
-
-impl StaStepConfig {
-    /// [`default_lag_clamp`] of this config's history (None for `Unbounded`, whose clamp is
-    /// `history` itself).
-    pub fn default_lag_clamp(&self) -> Option<usize> {
-        match self.strategy {
-            StaStrategy::Unbounded => None,
-            _ => default_lag_clamp(self.history),
-        }
-    }
 }
 
 /// How a cache maps lags to embeddings (fixed at construction).
@@ -127,7 +100,6 @@ struct HeadState {
 /// A per-layer STA step cache for `batch` environments (each with its own step counter).
 pub struct StaCache {
     cfg: StaStepConfig,
-    lag_clamp: Option<usize>,
     plan: Plan,
     /// E rows 0..=min(R,k) per head, `[H, rows, N·ds]`.
     e: Vec<f32>,
@@ -141,27 +113,10 @@ pub struct StaCache {
 }
 
 impl StaCache {
-    /// A cache with lag embeddings `e` `[H, history+1, N, ds]` (no lag clamp: the paper's
-    /// formula for every k).
+    /// A cache with lag embeddings `e` `[H, L, N, ds]`, L ≥ `cfg.history.lag_rows()` (k+1 for
+    /// `Unbounded`); only the first rows are read. With a clamped plan lags ≥ R share E_R
+    /// (the sum Σ_{j≥R} A_{t−j} is a sliding-window sum, so a step costs O(R) regardless of k).
     pub fn new(cfg: StaStepConfig, e: &Tensor) -> StaCache {
-        assert_eq!(
-            e.shape(),
-            &[cfg.heads, cfg.history + 1, cfg.n, cfg.ds],
-            "StaCache::new: e shape {:?} vs expected [H={}, k+1={}, N={}, ds={}]",
-            e.shape(),
-            cfg.heads,
-            cfg.history + 1,
-            cfg.n,
-            cfg.ds
-        );
-        Self::with_lag_clamp(cfg, e, None)
-    }
-
-    /// A cache whose lags ≥ R = `lag_clamp` share E_R (the sum Σ_{j≥R} A_{t−j} is a sliding
-    /// window sum, so a step costs O(R) regardless of k). E `[H, L, N, ds]` with
-    /// L ≥ [`lag_rows`]`(history, lag_clamp)` = min(R,k)+1. `None` (or R ≥ k) is the exact
-    /// formula. For `Unbounded` the clamp is always `history` and `lag_clamp` is ignored.
-    pub fn with_lag_clamp(cfg: StaStepConfig, e: &Tensor, lag_clamp: Option<usize>) -> StaCache {
         let StaStepConfig {
             heads,
             m,
@@ -173,15 +128,11 @@ impl StaCache {
             ..
         } = cfg;
         use StaStrategy::*;
-        let lag_clamp = if strategy == Unbounded {
-            None
-        } else {
-            lag_clamp
-        };
+        let k = history.k;
         let rows = if strategy == Unbounded {
-            history + 1
+            k + 1
         } else {
-            lag_rows(history, lag_clamp)
+            history.lag_rows()
         };
         assert!(
             e.rank() == 4
@@ -189,25 +140,22 @@ impl StaCache {
                 && e.dim(1) >= rows
                 && e.dim(2) == n
                 && e.dim(3) == ds,
-            "StaCache: e shape {:?} vs expected [H={heads}, ≥{rows} lag rows, N={n}, ds={ds}] (history {history}, lag clamp {lag_clamp:?})",
+            "StaCache: e shape {:?} vs expected [H={heads}, ≥{rows} lag rows, N={n}, ds={ds}] ({history:?}, {strategy:?})",
             e.shape()
         );
         let plan = match strategy {
             Unbounded => Plan {
-                rc: history,
+                rc: k,
                 shared: true,
                 window: None,
-                clamp: history,
+                clamp: k,
             },
-            _ => {
-                let r = lag_clamp.unwrap_or(history + 1);
-                Plan {
-                    rc: r.min(history + 1),
-                    shared: r <= history,
-                    window: Some(history),
-                    clamp: r.min(history),
-                }
-            }
+            _ => Plan {
+                rc: history.own_lags(),
+                shared: history.shares_lags(),
+                window: Some(k),
+                clamp: history.max_lag(),
+            },
         };
         let nds = n * ds;
         let lags_in = e.dim(1);
@@ -225,7 +173,7 @@ impl StaCache {
                 }
             }
         }
-        let cap = history + 1;
+        let cap = k + 1;
         let z = |on: bool, len: usize| {
             if on {
                 vec![0.0f32; len]
@@ -261,12 +209,11 @@ impl StaCache {
         };
         StaCache {
             cfg,
-            lag_clamp,
             plan,
             e: ev,
             rows,
             erev,
-            scale: sta_scale(dk, ds, history),
+            scale: history.scale(dk, ds),
             cap,
             heads: vec![hs; cfg.batch * heads],
         }
@@ -275,12 +222,6 @@ impl StaCache {
     /// The configuration.
     pub fn config(&self) -> &StaStepConfig {
         &self.cfg
-    }
-
-    /// The lag clamp R in use (None: exact formula; `Unbounded` reports None, its clamp is
-    /// `history`).
-    pub fn lag_clamp(&self) -> Option<usize> {
-        self.lag_clamp
     }
 
     /// Steps seen by environment `b` since its last reset.
@@ -522,7 +463,7 @@ fn step_head(
         n,
         dk,
         ds,
-        history,
+        history: History { k: history, .. },
         strategy,
         ..
     } = *c;
@@ -582,7 +523,7 @@ fn step_head(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::attention::sta::{sta_forward, sta_naive_general};
+    use crate::attention::sta::{sta_forward, sta_naive_general, StaInputs};
     use crate::attention::testutil::{rand, rel_err};
 
     fn at_t(x: &Tensor, t: usize) -> Tensor {
@@ -610,11 +551,13 @@ mod tests {
                 rand(&[b, h, tl, n, dv], seed + 3),
             );
             let e = rand(&[h, k + 1, n, ds], seed + 4);
-            let seq = sta_forward(&q, &kk, &s, &e, &v, k);
+            let hist = History::exact(k);
+            let seq = sta_forward(StaInputs::new(&q, &kk, &s, &e, &v), &hist).0;
             // env 1 restarts its episode at step r: its reference is the sequence from r.
             let r = tl / 2;
             let sub = |x: &Tensor| x.slice(2, r..tl);
-            let seq_r = sta_forward(&sub(&q), &sub(&kk), &sub(&s), &e, &sub(&v), k);
+            let (qr, kr, sr, vr) = (sub(&q), sub(&kk), sub(&s), sub(&v));
+            let seq_r = sta_forward(StaInputs::new(&qr, &kr, &sr, &e, &vr), &hist).0;
             for strategy in [
                 StaStrategy::Recompute,
                 StaStrategy::Paper,
@@ -628,7 +571,7 @@ mod tests {
                     dk,
                     ds,
                     dv,
-                    history: k,
+                    history: hist,
                     strategy,
                 };
                 let mut cache = StaCache::new(cfg, &e);
@@ -662,7 +605,6 @@ mod tests {
     /// strategy; E with the minimal R+1 rows and with k+1 rows both work.
     #[test]
     fn clamped_step_equals_sequence_and_oracle() {
-        use crate::attention::sta::sta_forward_clamped;
         // (b, h, t, m, n, dk, ds, dv, k, r, full E)
         for (ci, &(b, h, tl, m, n, dk, ds, dv, k, r, full)) in [
             (2, 2, 30, 3, 4, 5, 16, 3, 20, 16, false),
@@ -679,15 +621,16 @@ mod tests {
                 rand(&[b, h, tl, n, ds], seed + 2),
                 rand(&[b, h, tl, n, dv], seed + 3),
             );
-            let rows = if full { k + 1 } else { lag_rows(k, Some(r)) };
+            let hist = History::clamped(k, r);
+            let rows = if full { k + 1 } else { hist.lag_rows() };
             let e = rand(&[h, rows, n, ds], seed + 4);
-            let oracle = sta_naive_general(&q, &kk, &s, &e, &v, Some(k), r, k);
-            let seq = sta_forward_clamped(&q, &kk, &s, &e, &v, k, Some(r));
+            let oracle = sta_naive_general(StaInputs::new(&q, &kk, &s, &e, &v), Some(k), r, k);
+            let seq = sta_forward(StaInputs::new(&q, &kk, &s, &e, &v), &hist).0;
             assert!(rel_err(&seq, &oracle) <= 1e-5, "case {ci}: seq vs oracle");
             let rr = tl / 3;
             let sub = |x: &Tensor| x.slice(2, rr..tl);
-            let seq_r =
-                sta_forward_clamped(&sub(&q), &sub(&kk), &sub(&s), &e, &sub(&v), k, Some(r));
+            let (qr, kr, sr, vr) = (sub(&q), sub(&kk), sub(&s), sub(&v));
+            let seq_r = sta_forward(StaInputs::new(&qr, &kr, &sr, &e, &vr), &hist).0;
             for strategy in [
                 StaStrategy::Recompute,
                 StaStrategy::Paper,
@@ -701,11 +644,10 @@ mod tests {
                     dk,
                     ds,
                     dv,
-                    history: k,
+                    history: hist,
                     strategy,
                 };
-                let mut cache = StaCache::with_lag_clamp(cfg, &e, Some(r));
-                assert_eq!(cache.lag_clamp(), Some(r));
+                let mut cache = StaCache::new(cfg, &e);
                 for t in 0..tl {
                     if t == rr {
                         cache.reset_env(1);
@@ -727,20 +669,6 @@ mod tests {
                 }
             }
         }
-        let cfg = StaStepConfig {
-            batch: 1,
-            heads: 1,
-            m: 1,
-            n: 1,
-            dk: 1,
-            ds: 1,
-            dv: 1,
-            history: 40,
-            strategy: StaStrategy::Prefix,
-        };
-        assert_eq!(cfg.default_lag_clamp(), Some(DEFAULT_LAG_CLAMP));
-        assert_eq!(lag_rows(40, cfg.default_lag_clamp()), 17);
-        assert_eq!(lag_rows(15, default_lag_clamp(15)), 16);
     }
 
     /// Unbounded mode equals the whole-episode oracle with clamped lags, and windowed STA with
@@ -763,8 +691,9 @@ mod tests {
                 rand(&[b, h, tl, n, dv], seed + 3),
             );
             let e = rand(&[h, r + 1, n, ds], seed + 4);
-            let oracle = sta_naive_general(&q, &kk, &s, &e, &v, None, r, r);
-            let windowed = sta_forward(&q, &kk, &s, &e, &v, r);
+            let x = StaInputs::new(&q, &kk, &s, &e, &v);
+            let oracle = sta_naive_general(x, None, r, r);
+            let windowed = sta_forward(x, &History::exact(r)).0;
             let cfg = StaStepConfig {
                 batch: b,
                 heads: h,
@@ -773,7 +702,7 @@ mod tests {
                 dk,
                 ds,
                 dv,
-                history: r,
+                history: History::exact(r),
                 strategy: StaStrategy::Unbounded,
             };
             let mut cache = StaCache::new(cfg, &e);

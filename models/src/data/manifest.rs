@@ -141,7 +141,7 @@ impl Manifest {
         ] {
             check(field, v, max).map_err(err)?;
         }
-        crate::policy::validate_spec(&self.spec).map_err(|e| err(format!("spec: {e}")))?;
+        crate::factory::validate_spec(&self.spec).map_err(|e| err(format!("spec: {e}")))?;
         let mut files = std::collections::HashSet::new();
         let (mut eps, mut steps) = (0usize, 0usize);
         for (k, s) in self.shards.iter().enumerate() {

@@ -5,7 +5,7 @@ use super::sampler::{temporal_mask, Window};
 use crate::data::Dataset;
 use crate::error::{pstr, ModelError, Result};
 use crate::normalize::{Normalizer, StatsBuilder};
-use crate::policy::SeqBatch;
+use crate::observation::SeqBatch;
 use crosta_core::{EnvSpec, Tensor, TensorU8};
 
 /// One supervised batch: inputs, targets and which rows count in the loss.

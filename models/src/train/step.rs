@@ -142,7 +142,7 @@ pub fn train_step(
 /// A random batch fitting `spec` (B windows of L steps, all rows supervised), for benches.
 pub fn synthetic_batch(spec: &EnvSpec, b: usize, l: usize, seed: u64) -> TrainBatch {
     let mut rng = Rng::new(seed);
-    let seq = crate::policy::SeqBatch {
+    let seq = crate::observation::SeqBatch {
         proprio: normal_tensor(&mut rng, &[b, l, spec.proprio_dim], 0.0, 1.0),
         extero: (spec.extero_dim > 0)
             .then(|| normal_tensor(&mut rng, &[b, l, spec.extero_dim], 0.0, 1.0)),

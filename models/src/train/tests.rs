@@ -7,9 +7,10 @@ use crate::checkpoint::load_policy;
 use crate::config::{Arch, ModelConfig};
 use crate::data::{Dataset, DatasetWriter, EpisodeMeta, EpisodeRecord};
 use crate::error::ModelError;
+use crate::factory::build_policy;
 use crate::normalize::{Affine, Normalizer};
 use crate::normalized_policy::NormalizedPolicy;
-use crate::policy::{build_policy, Policy};
+use crate::policy::Policy;
 use crosta_autograd::SafeFile;
 use crosta_core::rng::{normal_tensor, Rng};
 use crosta_core::{EnvSpec, Tensor};
@@ -43,6 +44,7 @@ fn tiny(arch: Arch) -> ModelConfig {
         rnn_hidden: 16,
         tcn_kernel: 2,
         temporal_layers: 2,
+        lag_clamp: None,
     }
     .normalized()
 }
@@ -156,6 +158,28 @@ fn train_loss_falls_and_outputs_are_written() {
     let policy = build_policy(&tiny(Arch::Sta), ds.spec(), 1).unwrap();
     let e = Trainer::new(policy, &ds, cfg(5), &run).err().unwrap();
     assert!(e.to_string().contains(LAST_CKPT), "{e}");
+}
+
+#[test]
+fn window_shorter_than_the_history_window_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = write_ds(&d.path().join("ds"), standard_eps());
+    // tiny: k = 15, so the window must hold 16 steps.
+    let mut c = cfg(1);
+    c.window_len = 15;
+    let policy = build_policy(&tiny(Arch::Sta), ds.spec(), 1).unwrap();
+    let e = Trainer::new(policy, &ds, c, d.path().join("short"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("window-len 15") && e.contains("k+1 = 16") && !e.contains('\n'),
+        "{e}"
+    );
+    let mut c = cfg(1);
+    c.window_len = 16;
+    let policy = build_policy(&tiny(Arch::Sta), ds.spec(), 1).unwrap();
+    Trainer::new(policy, &ds, c, d.path().join("exact")).unwrap();
 }
 
 #[test]

@@ -125,6 +125,22 @@ impl TrainState {
     }
 }
 
+/// A training window must hold the model's whole history window W(t) (k+1 steps), else the
+/// model never trains on the lags it is stepped with.
+fn check_window_covers_history(mcfg: &crate::config::ModelConfig, cfg: &TrainConfig) -> Result<()> {
+    let need = mcfg.history + 1;
+    if cfg.window_len < need {
+        return Err(ModelError::InvalidArgument {
+            name: "window_len".into(),
+            detail: format!(
+                "train config: --window-len {} is shorter than the model's window k+1 = {need} (history {}); use --window-len ≥ {need} or a smaller history",
+                cfg.window_len, mcfg.history
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// [`crate::limits::check_training_size`] for `cfg`'s batch, as a `batch` argument error.
 fn check_training_size(
     mcfg: &crate::config::ModelConfig,
@@ -201,6 +217,7 @@ impl<'d> Trainer<'d> {
         cfg.validate()?;
         cfg.threads = cfg.resolved_threads();
         dataset.check_compatible(policy.spec())?;
+        check_window_covers_history(policy.config(), &cfg)?;
         check_training_size(policy.config(), policy.spec(), &cfg)?;
         if run_dir.join(LAST_CKPT).exists() {
             return Err(ModelError::InvalidArgument {

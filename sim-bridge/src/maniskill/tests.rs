@@ -356,7 +356,7 @@ fn train_and_evaluate_briefly(ds: &crosta_models::data::Dataset, task: &str, tmp
         steps: 5,
         batch: 2,
         threads: 1,
-        window_len: 8,
+        window_len: 16,
         progress: false,
         ckpt_every: 5,
         val_every: 5,

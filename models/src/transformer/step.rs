@@ -1,108 +1,21 @@
-//! The STA Transformer (`sta`, docs/architecture.md §4) and its decoder twins `nohist` (k = 0)
-//! and `xattn` (standard windowed cross-attention, paper eq. 1): M = action_dim decoder tokens
-//! per step.
-//!
-//! Per block (pre-norm): x += SelfAttn(RMSNorm₁ x) over the window's decoder tokens;
-//! x += Cross(RMSNorm₂ x, Z) with Z the window's state tokens; x += FFN(RMSNorm₃ x).
-//! Then RMSNorm and a per-token MLP head → one action value per joint.
-//!
-//! Cached step mode runs off the graph: a packed snapshot of the weights (`FastNet`, built with
-//! the caches; q/k/v and cross k/v/s fused into one product each) and preallocated buffers;
-//! same math as sequence mode (tests: step == sequence ≤ 1e-4).
+//! The Cached step engine of the decoder policies: a packed snapshot of the weights
+//! (`FastNet`, q/k/v and cross k/v/s each fused into one product), the per-layer caches
+//! (`KvCache`, `StaCache` or `XattnCache`) and preallocated buffers, so a step runs off the
+//! graph; plus the Exact step (the sequence forward over each env's window). Same math as
+//! `DecoderPolicy::forward_inner` (tests: step == sequence ≤ 1e-4).
 
-use crate::config::{Arch, ModelConfig};
-use crate::encoder::{Encoder, EncoderStep};
+use super::DecoderPolicy;
+use crate::encoder::EncoderStep;
+use crate::episode::{EpisodeState, StepMode};
 use crate::error::Result;
-use crate::nn::{
-    heads_from_tokens, merge_heads, rms_rows, split_heads, split_items, step_heads,
-    tokens_from_heads, unstep_heads, Act, Builder, Ctx, Linear, Mlp, RmsNorm, SharedMut,
-};
-use crate::policy::{
-    begin_step, check_seq, check_step, end_step, AttentionMaps, EpisodeState, Policy, SeqBatch,
-    StepMode, StepObs,
-};
-use crate::xattn::{xattn_seq, XattnCache};
-use crosta_autograd::{Graph, ParamId, ParamStore, Var};
-use crosta_core::attention::{to_heads, KvCache, StaCache, StaStepConfig, StaStrategy};
+use crate::nn::{heads_from_tokens, rms_rows, tokens_from_heads, Ctx, Linear};
+use crate::observation::StepObs;
+use crate::policy::{AttentionMaps, StepEnvs};
+use crate::xattn::XattnCache;
+use crosta_autograd::{Graph, ParamId};
+use crosta_core::attention::{KvCache, StaCache, StaStepConfig, StaStrategy};
 use crosta_core::ops::step_linear::{Epilogue, PackedLinear, WeightFormat};
-use crosta_core::rng::Rng;
-use crosta_core::{EnvSpec, Tensor};
-
-/// Multi-head self-attention projections `{q,k,v,o}` (windowed, causal in time).
-pub(crate) struct SelfAttn {
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    o: Linear,
-}
-
-impl SelfAttn {
-    /// Registers `{name}.{q,k,v,o}` (d → d, with bias).
-    pub fn new(b: &mut Builder, name: &str, d: usize) -> SelfAttn {
-        SelfAttn {
-            q: b.linear(&format!("{name}.q"), d, d, true),
-            k: b.linear(&format!("{name}.k"), d, d, true),
-            v: b.linear(&format!("{name}.v"), d, d, true),
-            o: b.linear(&format!("{name}.o"), d, d, true),
-        }
-    }
-
-    /// Sequence mode: `[B,T,X,d]` → `[B,T,X,d]`, step t sees all tokens of W(t).
-    pub fn seq(&self, c: Ctx, x: Var, heads: usize, k: usize) -> Var {
-        let g = c.g;
-        let a = g.window_attention_tokens(
-            self.q.fwd(c, x),
-            self.k.fwd(c, x),
-            self.v.fwd(c, x),
-            heads,
-            k,
-        );
-        self.o.fwd(c, a)
-    }
-
-    /// Step mode: `[B,1,X,d]` through the layer's KV cache.
-    pub fn step(&self, c: Ctx, x: Var, heads: usize, cache: &mut KvCache) -> Var {
-        let g = c.g;
-        let q = step_heads(g, self.q.fwd(c, x), heads);
-        let kk = step_heads(g, self.k.fwd(c, x), heads);
-        let v = step_heads(g, self.v.fwd(c, x), heads);
-        let a = cache.step(&q, &kk, &v);
-        self.o.fwd(c, unstep_heads(g, a))
-    }
-}
-
-/// STA or lag-embedded cross-attention: `{q,k,v,(s),o}` and `lag_emb` `[k+1,N,d]`.
-struct Cross {
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    s: Option<Linear>,
-    o: Linear,
-    lag_emb: ParamId,
-}
-
-struct Block {
-    norm1: RmsNorm,
-    self_attn: SelfAttn,
-    norm2: RmsNorm,
-    cross: Cross,
-    norm3: RmsNorm,
-    ffn: Mlp,
-}
-
-/// `sta`, `nohist` and `xattn` policies.
-pub(crate) struct DecoderPolicy {
-    cfg: ModelConfig,
-    spec: EnvSpec,
-    store: ParamStore,
-    enc: Encoder,
-    in_proj: Linear,
-    joint_emb: ParamId,
-    blocks: Vec<Block>,
-    norm: RmsNorm,
-    head: Mlp,
-    sta: bool,
-}
+use crosta_core::Tensor;
 
 /// Step-mode snapshot of one block: packed weights (same-input projections concatenated).
 struct FastBlock {
@@ -151,7 +64,7 @@ struct FastNet {
 }
 
 /// Step caches of a decoder policy.
-struct DecState {
+pub(super) struct DecState {
     built: bool,
     net: Option<FastNet>,
     kv: Vec<KvCache>,
@@ -161,126 +74,14 @@ struct DecState {
     e: Vec<Tensor>,
     /// Per layer ring of s projections `[B][k+1][H][N][ds]` (STA maps).
     ring_s: Vec<Vec<f32>>,
-    maps: Vec<Option<AttentionMaps>>,
+    /// Per env: the maps of its latest step, when recorded.
+    pub(super) maps: Vec<Option<AttentionMaps>>,
 }
 
-impl DecoderPolicy {
-    /// Builds the decoder for `cfg.arch` ∈ {sta, nohist, xattn}.
-    pub fn new(cfg: ModelConfig, spec: EnvSpec, seed: u64) -> Result<DecoderPolicy> {
-        let mut store = ParamStore::new();
-        let mut b = Builder {
-            store: &mut store,
-            rng: Rng::new(seed),
-        };
-        let d = cfg.d_model;
-        let enc = Encoder::new(&mut b, &cfg, &spec)?;
-        let n = enc.n_tokens;
-        let m = spec.action_dim;
-        let sta = cfg.arch != Arch::Xattn;
-        let in_proj = b.linear("input.proj", spec.proprio_dim, d, true);
-        let joint_emb = b.embedding("input.joint_emb", &[m, d]);
-        let mut blocks = Vec::new();
-        for l in 0..cfg.n_layers {
-            let p = format!("blocks.{l}");
-            blocks.push(Block {
-                norm1: b.rms(&format!("{p}.norm1"), d),
-                self_attn: SelfAttn::new(&mut b, &format!("{p}.self_attn"), d),
-                norm2: b.rms(&format!("{p}.norm2"), d),
-                cross: Cross {
-                    q: b.linear(&format!("{p}.cross.q"), d, d, true),
-                    k: b.linear(&format!("{p}.cross.k"), d, d, true),
-                    v: b.linear(&format!("{p}.cross.v"), d, d, true),
-                    s: sta.then(|| b.linear(&format!("{p}.cross.s"), d, d, true)),
-                    o: b.linear(&format!("{p}.cross.o"), d, d, true),
-                    lag_emb: b.embedding(&format!("{p}.cross.lag_emb"), &[cfg.history + 1, n, d]),
-                },
-                norm3: b.rms(&format!("{p}.norm3"), d),
-                ffn: b.mlp(&format!("{p}.ffn"), d, cfg.ffn_mult * d, d),
-            });
-        }
-        let norm = b.rms("norm", d);
-        let head = b.mlp("head", d, d, 1);
-        Ok(DecoderPolicy {
-            cfg,
-            spec,
-            store,
-            enc,
-            in_proj,
-            joint_emb,
-            blocks,
-            norm,
-            head,
-            sta,
-        })
-    }
-
-    /// Decoder input tokens `[B,T,M,d]`: Linear(proprio) + joint embedding.
-    fn input_tokens(&self, c: Ctx, proprio: &Tensor) -> Var {
-        let g = c.g;
-        let (b, t) = (proprio.dim(0), proprio.dim(1));
-        let x = self.in_proj.fwd(c, g.constant(proprio.clone()));
-        let x = g.reshape(x, &[b, t, 1, self.cfg.d_model]);
-        g.add(x, c.p(self.joint_emb))
-    }
-
-    /// Final norm + head: `[B,T,M,d]` → `[B,T,M]`.
-    fn output(&self, c: Ctx, x: Var) -> Var {
-        let s = c.g.shape(x);
-        let y = self.head.fwd(c, self.norm.fwd(c, x), Act::Gelu);
-        c.g.reshape(y, &s[..3])
-    }
-
-    /// Lag embeddings of layer `l` over heads: `[H,k+1,N,dh]` (STA) as a graph value.
-    fn lag_heads(&self, c: Ctx, l: usize) -> Var {
-        let g = c.g;
-        let (k1, n, h) = (self.cfg.history + 1, self.enc.n_tokens, self.cfg.n_heads);
-        let e = c.p(self.blocks[l].cross.lag_emb);
-        let e = g.reshape(e, &[k1, n, h, self.cfg.head_dim()]);
-        g.permute(e, &[2, 0, 1, 3])
-    }
-
-    /// xattn: the lag embeddings through W_k / W_v (no bias): `[H,(k+1)·N,dh]` each.
-    fn lag_kv(&self, c: Ctx, l: usize) -> (Var, Var) {
-        let g = c.g;
-        let cr = &self.blocks[l].cross;
-        let (k1, n, h, dh) = (
-            self.cfg.history + 1,
-            self.enc.n_tokens,
-            self.cfg.n_heads,
-            self.cfg.head_dim(),
-        );
-        let e = c.p(cr.lag_emb);
-        let f = |w: ParamId| {
-            let x = g.linear(e, c.p(w), None);
-            let x = g.reshape(x, &[k1 * n, h, dh]);
-            g.permute(x, &[1, 0, 2])
-        };
-        (f(cr.k.w), f(cr.v.w))
-    }
-}
-
-impl Policy for DecoderPolicy {
-    fn config(&self) -> &ModelConfig {
-        &self.cfg
-    }
-    fn spec(&self) -> &EnvSpec {
-        &self.spec
-    }
-    fn params(&self) -> &ParamStore {
-        &self.store
-    }
-    fn params_mut(&mut self) -> &mut ParamStore {
-        &mut self.store
-    }
-
-    fn forward_sequence(&self, g: &Graph, batch: &SeqBatch) -> Result<Var> {
-        check_seq(&self.spec, batch)?;
-        Ok(self.forward_inner(g, batch, None))
-    }
-
-    fn new_state(&self, num_envs: usize) -> EpisodeState {
-        // Caches are built on the first Cached-mode step (Exact mode never needs them).
-        let st = DecState {
+impl DecState {
+    /// No caches yet: they are built on the first Cached step.
+    pub(super) fn empty(num_envs: usize) -> DecState {
+        DecState {
             built: false,
             net: None,
             kv: Vec::new(),
@@ -289,15 +90,19 @@ impl Policy for DecoderPolicy {
             e: Vec::new(),
             ring_s: Vec::new(),
             maps: vec![None; num_envs],
-        };
-        EpisodeState::new(num_envs, self.cfg.history, Box::new(st))
+        }
     }
+}
 
-    fn step(&self, state: &mut EpisodeState, obs: &StepObs) -> Result<Tensor> {
-        check_step(&self.spec, state.num_envs, obs)?;
-        let reset = begin_step(state, obs);
+impl StepEnvs for DecoderPolicy {
+    fn step_envs(
+        &self,
+        state: &mut EpisodeState,
+        obs: &StepObs,
+        reset: &[usize],
+    ) -> Result<Tensor> {
         if state.mode() == StepMode::Exact {
-            return self.step_exact(state, &reset);
+            return self.step_exact(state, reset);
         }
         let steps = state.steps.clone();
         let record = state.record_attention;
@@ -307,7 +112,7 @@ impl Policy for DecoderPolicy {
         if !st.built {
             self.build_caches(st, num_envs, fmt);
         }
-        for &e in &reset {
+        for &e in reset {
             for kv in &mut st.kv {
                 kv.reset_env(e);
             }
@@ -319,14 +124,7 @@ impl Policy for DecoderPolicy {
             }
             st.maps[e] = None;
         }
-        let y = self.step_cached(st, obs, &steps, record);
-        end_step(state);
-        Ok(y)
-    }
-
-    fn attention_maps(&self, state: &EpisodeState, env: usize) -> Option<AttentionMaps> {
-        let st = state.inner.downcast_ref::<DecState>()?;
-        st.maps.get(env)?.clone()
+        Ok(self.step_cached(st, obs, &steps, record))
     }
 }
 
@@ -357,7 +155,7 @@ impl DecoderPolicy {
                     dk: dh,
                     ds: dh,
                     dv: dh,
-                    history: k,
+                    history: self.cfg.history_plan(),
                     strategy: StaStrategy::Prefix,
                 };
                 st.sta.push(StaCache::new(cfg, &e));
@@ -585,60 +383,6 @@ impl DecoderPolicy {
         Tensor::from_vec(y, &[b, m])
     }
 
-    /// Stores s `[B,H,N,ds]` of the current step into the ring (slot t mod (k+1)).
-    fn push_s(&self, ring: &mut [f32], s: &Tensor, steps: &[usize]) {
-        let blk = self.cfg.n_heads * self.enc.n_tokens * self.cfg.head_dim();
-        let cap = self.cfg.history + 1;
-        let out = SharedMut::new(ring);
-        split_items(steps.len(), steps.len() * blk, |e0, e1| {
-            for (e, &t) in steps.iter().enumerate().take(e1).skip(e0) {
-                let dst = (e * cap + t % cap) * blk;
-                // SAFETY: env e's ring slots are written by the part that owns e only.
-                unsafe { out.range(dst, dst + blk) }
-                    .copy_from_slice(&s.data()[e * blk..(e + 1) * blk]);
-            }
-        });
-    }
-
-    /// Per env `[H,|W|,N,N]` from the ring of s (cached mode).
-    fn maps_of(&self, ring: &[f32], e: &Tensor, steps: &[usize]) -> Vec<Tensor> {
-        let (h, n, dh) = (self.cfg.n_heads, self.enc.n_tokens, self.cfg.head_dim());
-        let cap = self.cfg.history + 1;
-        let blk = h * n * dh;
-        steps
-            .iter()
-            .enumerate()
-            .map(|(ei, &t)| {
-                let nwin = t.min(self.cfg.history) + 1;
-                self.transition_maps(e.data(), nwin, |w, hh, r, x| {
-                    let tau = t + 1 - nwin + w;
-                    ring[(ei * cap + tau % cap) * blk + (hh * n + r) * dh + x]
-                })
-            })
-            .collect()
-    }
-
-    /// `[H,nwin,N,N]`: block w (oldest first) = S_w S_lastᵀ, S_w = s_w + E_{nwin−1−w}
-    /// (docs/sta.md §2: S_τ = s_τ + E_{t−τ}); `s_at(w, head, token, x)` reads s.
-    fn transition_maps(
-        &self,
-        e: &[f32],
-        nwin: usize,
-        s_at: impl Fn(usize, usize, usize, usize) -> f32,
-    ) -> Tensor {
-        let (h, n, dh) = (self.cfg.n_heads, self.enc.n_tokens, self.cfg.head_dim());
-        let cap = self.cfg.history + 1;
-        let big_s = |w: usize, hh: usize, r: usize, x: usize| {
-            s_at(w, hh, r, x) + e[((hh * cap + (nwin - 1 - w)) * n + r) * dh + x]
-        };
-        Tensor::from_fn(&[h, nwin, n, n], |i| {
-            let (hh, w, r, cc) = (i / (nwin * n * n), (i / (n * n)) % nwin, (i / n) % n, i % n);
-            (0..dh)
-                .map(|x| big_s(w, hh, r, x) * big_s(nwin - 1, hh, cc, x))
-                .sum()
-        })
-    }
-
     /// Exact step: the sequence forward over each env's window (maps captured when asked).
     fn step_exact(&self, state: &mut EpisodeState, reset: &[usize]) -> Result<Tensor> {
         let record = state.record_attention && self.sta;
@@ -671,66 +415,16 @@ impl DecoderPolicy {
         for (e, m) in maps {
             st.maps[e] = Some(m);
         }
-        end_step(state);
         Ok(y)
-    }
-
-    /// Sequence forward (inputs validated); `capture` receives per layer the STA s `[B,H,T,N,ds]`
-    /// and lag embeddings `[H,k+1,N,ds]`.
-    fn forward_inner(
-        &self,
-        g: &Graph,
-        batch: &SeqBatch,
-        mut capture: Option<&mut Vec<(Tensor, Tensor)>>,
-    ) -> Var {
-        let c = Ctx { g, s: &self.store };
-        let (h, k) = (self.cfg.n_heads, self.cfg.history);
-        let z = self.enc.forward(
-            c,
-            &batch.proprio,
-            batch.extero.as_ref(),
-            &batch.rgb,
-            &batch.extero_present,
-        );
-        let mut x = self.input_tokens(c, &batch.proprio);
-        for (l, blk) in self.blocks.iter().enumerate() {
-            let a = blk.self_attn.seq(c, blk.norm1.fwd(c, x), h, k);
-            x = g.add(x, a);
-            let cr = &blk.cross;
-            let q = cr.q.fwd(c, blk.norm2.fwd(c, x));
-            let (kz, vz) = (cr.k.fwd(c, z), cr.v.fwd(c, z));
-            let a = match &cr.s {
-                // STA, paper eq. 2 (fused prefix form; heads split inside the op).
-                Some(sl) => {
-                    let s = sl.fwd(c, z);
-                    let e = self.lag_heads(c, l);
-                    if let Some(cap) = capture.as_deref_mut() {
-                        cap.push((to_heads(&g.value(s), h), (*g.value(e)).clone()));
-                    }
-                    g.sta_tokens(q, kz, s, e, vz, h, k, None)
-                }
-                None => {
-                    let (ke, ve) = self.lag_kv(c, l);
-                    let (q, kz, vz) = (
-                        split_heads(g, q, h),
-                        split_heads(g, kz, h),
-                        split_heads(g, vz, h),
-                    );
-                    merge_heads(g, xattn_seq(g, q, kz, vz, ke, ve, k))
-                }
-            };
-            x = g.add(x, cr.o.fwd(c, a));
-            let f = blk.ffn.fwd(c, blk.norm3.fwd(c, x), Act::Gelu);
-            x = g.add(x, f);
-        }
-        self.output(c, x)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use crate::config::{Arch, ModelConfig};
-    use crate::policy::{build_policy, EpisodeState, StepMode, StepObs};
+    use crate::episode::{EpisodeState, StepMode};
+    use crate::factory::build_policy;
+    use crate::observation::StepObs;
     use crosta_core::ops::step_linear::WeightFormat;
     use crosta_core::rng::{normal_tensor, Rng};
     use crosta_core::EnvSpec;
