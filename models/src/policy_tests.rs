@@ -952,3 +952,40 @@ fn paper_config_timings() {
         );
     }
 }
+
+/// Cached step cost of the `small` STA model against k, exact lags vs the lag clamp R = 16
+/// (prints only; not a timing assertion). Measured on a warm cache past the window, 16 envs:
+/// `cargo test --release -p crosta-models sta_step_cost_against_k -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn sta_step_cost_against_k() {
+    let spec = spec(9, 30, 8, 0);
+    let envs = 16;
+    for (k, clamp) in [(15, None), (63, None), (63, Some(16)), (255, Some(16))] {
+        let cfg = ModelConfig {
+            history: k,
+            lag_clamp: clamp,
+            ..ModelConfig::small(Arch::Sta)
+        };
+        let p = build_policy(&cfg, &spec, 0).unwrap();
+        let steps = k + 1 + 20;
+        let streams: Vec<Stream> = (0..envs as u64)
+            .map(|e| stream(&spec, steps, e, &[]))
+            .collect();
+        let mut st = p.new_state(envs).with_mode(StepMode::Cached);
+        let mut timed = Vec::new();
+        for t in 0..steps {
+            let obs = obs_of(&streams, &vec![t; envs], &vec![t == 0; envs]);
+            let t0 = std::time::Instant::now();
+            p.step(&mut st, &obs).unwrap();
+            if t > k {
+                timed.push(t0.elapsed().as_secs_f64() * 1e6);
+            }
+        }
+        timed.sort_by(f64::total_cmp);
+        println!(
+            "k {k:>3} lag_clamp {clamp:?}: cached step (16 envs) median {:>8.1} µs",
+            timed[timed.len() / 2]
+        );
+    }
+}

@@ -837,6 +837,7 @@ mod tests {
         StaInputs::new(&x[0], &x[1], &x[2], &x[3], &x[4])
     }
 
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn inputs(
         b: usize,
         h: usize,
@@ -859,7 +860,10 @@ mod tests {
     }
 
     /// Sampled shape combinations from {1,3,8,16,64}, each k, T > k and T ≤ k, B > 1.
-    fn cases() -> Vec<(usize, usize, usize, usize, usize, usize, usize, usize)> {
+    /// (b, h, t, m, n, dk, ds, k).
+    type Case = (usize, usize, usize, usize, usize, usize, usize, usize);
+
+    fn cases() -> Vec<Case> {
         // (b, h, t, m, n, dk, ds, k)
         vec![
             (2, 2, 5, 3, 8, 16, 3, 0),
