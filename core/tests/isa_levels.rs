@@ -33,15 +33,7 @@ fn each_level(mut f: impl FnMut(Isa)) {
 }
 
 /// Deterministic uniform [-1, 1).
-fn rand(shape: &[usize], seed: u64) -> Tensor {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(7);
-    Tensor::from_fn(shape, |_| {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    })
-}
+use crosta_core::testing::rand;
 
 /// `x · wᵀ` in f64, `x` `[m, k]`, `w` `[n, k]`.
 fn naive_xwt(x: &[f32], w: &[f32], m: usize, k: usize, n: usize) -> Vec<f64> {

@@ -28,7 +28,7 @@ mod self_attn;
 mod temporal;
 mod transformer;
 mod window_buf;
-mod xattn;
+mod windowed_cross_attn;
 
 pub use checkpoint::{load_policy, save_policy};
 pub use config::{Arch, ModelConfig};

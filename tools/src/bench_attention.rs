@@ -16,7 +16,6 @@ use crosta_core::attention::{
     sta_backward, sta_forward, window_attention_backward, window_attention_forward, History,
     KvCache, StaCache, StaInputs, StaStepConfig, StaStrategy,
 };
-use crosta_core::Tensor;
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -86,15 +85,7 @@ const N: usize = 16;
 const DH: usize = D / H;
 const UNBOUNDED_R: usize = 15;
 
-fn rand(shape: &[usize], seed: u64) -> Tensor {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(7);
-    Tensor::from_fn(shape, |_| {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    })
-}
+use crosta_core::testing::rand;
 
 /// Median of repeated timings of `f` (one warm-up, ≥ 3 reps, up to `budget_s` or `max_reps`).
 fn time_us(mut f: impl FnMut(), budget_s: f64, max_reps: usize) -> f64 {

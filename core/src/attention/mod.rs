@@ -25,14 +25,15 @@
 //! share E_R, kept as a sliding sum of A, so step cost is flat in k; E then has
 //! [`History::lag_rows`] = R+1 rows. The oracle is [`sta_naive`] with the same history; k ≤ R
 //! is the paper's formula exactly.
-//! Step-mode GEMMs, exp and softmax use the AVX-512 microkernels of `fast`.
+//! Step-mode GEMMs, exp and softmax use the AVX-512 / AVX2 microkernels of `step_simd`; the
+//! small loops (dot, axpy, softmax rows) live in `tiny_loops`.
 
-pub(crate) mod fast;
 pub mod heads;
 pub mod history;
-pub(crate) mod kernels;
 pub mod sta;
 pub mod sta_step;
+pub(crate) mod step_simd;
+pub(crate) mod tiny_loops;
 pub mod window;
 
 pub use heads::{from_heads, to_heads};

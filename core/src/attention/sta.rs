@@ -2,7 +2,7 @@
 //! reassociated (prefix) form with its backward pass — no [T,T,N,N] tensor is ever built.
 
 use super::history::{shifted, History};
-use super::kernels::{
+use super::tiny_loops::{
     add_into, axpy, dot, gemm_nn, gemm_nn_sum, gemm_nt, gemm_tn, go_parallel, multiversion, simd,
     softmax_rows, softmax_rows_backward,
 };

@@ -14,9 +14,9 @@
 //! k ≤ R is the paper's formula exactly. The sequence kernels read the same [`History`]
 //! (`sta::sta_forward`), so training and inference agree.
 
-use super::fast::{gemm, gemm_segs, softmax_scaled, transpose, Seg};
 use super::history::{shifted, History};
-use super::kernels::{gemm_nn, gemm_nt, go_parallel, multiversion, simd, softmax_rows};
+use super::step_simd::{gemm, gemm_segs, softmax_scaled, transpose, Seg};
+use super::tiny_loops::{gemm_nn, gemm_nt, go_parallel, multiversion, simd, softmax_rows};
 use crate::Tensor;
 use rayon::prelude::*;
 

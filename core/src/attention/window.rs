@@ -10,8 +10,8 @@
 //! over the window's columns only; the forward keeps the row log-sum-exp, and the backward
 //! recomputes P from it and is five GEMMs per block (see `window_attention_backward`).
 
-use super::fast::{self, gemm_segs, softmax_scaled, Seg};
-use super::kernels::{dot, go_parallel, simd};
+use super::step_simd::{self, gemm_segs, softmax_scaled, Seg};
+use super::tiny_loops::{dot, go_parallel, simd};
 use crate::ops::fastmath::exp_f32;
 use crate::Tensor;
 use rayon::prelude::*;
@@ -99,10 +99,10 @@ fn block_scores(
     nk: usize,
     dk: usize,
 ) {
-    fast::transpose(&mut kt[..dk * nk], k_blk, nk, dk);
+    step_simd::transpose(&mut kt[..dk * nk], k_blk, nk, dk);
     let sc = &mut sc[..rows * nk];
     sc.fill(0.0);
-    fast::gemm(sc, q_blk, &kt[..dk * nk], rows, dk, nk);
+    step_simd::gemm(sc, q_blk, &kt[..dk * nk], rows, dk, nk);
 }
 
 /// Windowed attention forward (history `k`): returns out `[B,H,T,M,dv]` and lse `[B,H,T,M]`.
@@ -167,7 +167,7 @@ pub fn window_attention_forward(
             }
             let ob = &mut o[t0 * m * dv..t1 * m * dv];
             ob.fill(0.0);
-            fast::gemm(
+            step_simd::gemm(
                 ob,
                 &w.sc[..rows * nk],
                 &vb[kl * n * dv..t1 * n * dv],
@@ -253,10 +253,10 @@ pub fn window_attention_backward(
             let do_blk = &gob[t0 * m * dv..t1 * m * dv];
             block_scores(&mut w.sc, &mut w.kt, q_blk, k_blk, rows, nk, dk);
             // dP = dO · Vᵀ.
-            fast::transpose(&mut w.kt[..dv * nk], &vb[kl * n * dv..t1 * n * dv], nk, dv);
+            step_simd::transpose(&mut w.kt[..dv * nk], &vb[kl * n * dv..t1 * n * dv], nk, dv);
             let dp = &mut w.dp[..rows * nk];
             dp.fill(0.0);
-            fast::gemm(dp, do_blk, &w.kt[..dv * nk], rows, dv, nk);
+            step_simd::gemm(dp, do_blk, &w.kt[..dv * nk], rows, dv, nk);
             for t in t0..t1 {
                 let (c0, c1) = window_cols(t, history, kl, n);
                 for r in 0..m {
@@ -276,9 +276,9 @@ pub fn window_attention_backward(
                     dp_row[c1..].fill(0.0);
                 }
             }
-            fast::gemm(&mut gq[t0 * m * dk..t1 * m * dk], dp, k_blk, rows, nk, dk);
-            fast::transpose(&mut w.tr[..nk * rows], dp, rows, nk);
-            fast::gemm(
+            step_simd::gemm(&mut gq[t0 * m * dk..t1 * m * dk], dp, k_blk, rows, nk, dk);
+            step_simd::transpose(&mut w.tr[..nk * rows], dp, rows, nk);
+            step_simd::gemm(
                 &mut gk[kl * n * dk..t1 * n * dk],
                 &w.tr[..nk * rows],
                 q_blk,
@@ -286,8 +286,8 @@ pub fn window_attention_backward(
                 rows,
                 dk,
             );
-            fast::transpose(&mut w.tr[..nk * rows], &w.sc[..rows * nk], rows, nk);
-            fast::gemm(
+            step_simd::transpose(&mut w.tr[..nk * rows], &w.sc[..rows * nk], rows, nk);
+            step_simd::gemm(
                 &mut gv[kl * n * dv..t1 * n * dv],
                 &w.tr[..nk * rows],
                 do_blk,
@@ -486,7 +486,7 @@ impl KvCache {
                 }],
             );
             softmax_scaled(sc, m, cols, cols, scale);
-            fast::gemm(o, sc, &vr[..cols * dv], m, cols, dv);
+            step_simd::gemm(o, sc, &vr[..cols * dv], m, cols, dv);
         };
         let (ck, cv, co) = (
             (cap * nk * dk).max(1),

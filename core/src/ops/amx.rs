@@ -48,7 +48,7 @@ pub fn bf16_round(v: f32) -> u16 {
     }
 }
 
-crate::attention::kernels::multiversion! {
+crate::cpu::simd::multiversion! {
 /// One activation row into its tile row: element `p` of `src` goes to
 /// `dst[(p / TK)·T·TK + p % TK]` (the row's slot in each successive 16×32 tile), rounded to
 /// bf16; the rest of the last tile row and, for an empty `src` (a padding row), all tile rows

@@ -3,7 +3,7 @@
 //!
 //! c = σ(f)⊙c_prev + σ(i)⊙tanh(g),  h = σ(o)⊙tanh(c).
 
-use crate::attention::kernels::multiversion;
+use crate::cpu::simd::multiversion;
 use crate::ops::fastmath::exp_f32;
 use crate::Tensor;
 

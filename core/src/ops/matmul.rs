@@ -435,15 +435,7 @@ mod tests {
     use super::*;
 
     /// Deterministic pseudo-random tensor in [-1, 1).
-    fn rand(shape: &[usize], seed: u64) -> Tensor {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xDEAD_BEEF;
-        Tensor::from_fn(shape, |_| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-    }
+    use crate::testing::rand;
 
     #[test]
     fn every_backend_matches_naive() {

@@ -1,7 +1,8 @@
 //! Normalizations over the last axis, as PyTorch's `nn.RMSNorm` and `nn.LayerNorm` (biased
 //! variance), with their backward kernels (shared by the autograd rules and fused layers).
 
-use crate::attention::kernels::{dot, multiversion};
+use crate::attention::tiny_loops::dot;
+use crate::cpu::simd::multiversion;
 use crate::Tensor;
 
 /// Default RMSNorm eps used by crosta (PyTorch's `eps=None` would use f32 machine epsilon).

@@ -989,17 +989,7 @@ mod tests {
     use crate::ops::matmul::matmul_naive;
 
     /// Deterministic pseudo-random tensor in [-1, 1).
-    fn rand(shape: &[usize], seed: u64) -> Tensor {
-        let mut s = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        Tensor::from_fn(shape, |_| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-    }
+    use crate::testing::rand;
 
     fn isas() -> Vec<Isa> {
         crate::cpu::available_levels()

@@ -575,7 +575,7 @@ fn finish<const ACT: u8, const ACC: bool>(out: &mut [f32], v: &[f32], bias: Opti
     }
 }
 
-crate::attention::kernels::multiversion! {
+crate::cpu::simd::multiversion! {
 /// `out (+)= act(v + bias)` (`bias` empty: none), AVX-512 where available.
 fn finish_row(out: &mut [f32], v: &[f32], bias: &[f32], act: Epilogue, accumulate: bool) {
     let bias = (!bias.is_empty()).then_some(bias);
@@ -613,7 +613,7 @@ fn epilogue<const ACT: u8>(row: &mut [f32], bias: &[f32], old: &[f32]) {
     }
 }
 
-crate::attention::kernels::multiversion! {
+crate::cpu::simd::multiversion! {
 /// The panel path's epilogue on one row segment, at the active SIMD width (the GELU of the
 /// FFN's wide layer is most of a small-config step's non-GEMM time otherwise).
 fn epilogue_row(row: &mut [f32], bias: &[f32], old: &[f32], act: Epilogue) {

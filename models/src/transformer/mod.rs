@@ -29,7 +29,7 @@ use crate::nn::{merge_heads, split_heads, Act, Builder, Ctx, Linear, Mlp, RmsNor
 use crate::observation::{SeqBatch, StepObs};
 use crate::policy::{run_step, AttentionMaps, Policy};
 use crate::self_attn::SelfAttn;
-use crate::xattn::xattn_seq;
+use crate::windowed_cross_attn::xattn_seq;
 use crosta_autograd::{Graph, ParamId, ParamStore, Var};
 use crosta_core::attention::to_heads;
 use crosta_core::rng::Rng;

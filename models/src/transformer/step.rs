@@ -11,7 +11,7 @@ use crate::error::Result;
 use crate::nn::{heads_from_tokens, rms_rows, tokens_from_heads, Ctx, Linear};
 use crate::observation::StepObs;
 use crate::policy::{AttentionMaps, StepEnvs};
-use crate::xattn::XattnCache;
+use crate::windowed_cross_attn::XattnCache;
 use crosta_autograd::{Graph, ParamId};
 use crosta_core::attention::{KvCache, StaCache, StaStepConfig, StaStrategy};
 use crosta_core::ops::step_linear::{Epilogue, PackedLinear, WeightFormat};

@@ -1,3 +1,6 @@
+//! The cross-attention layer of the `xattn` baseline (the policy itself is the decoder in
+//! `transformer/` built with `Arch::Xattn`; this file is only its eq. 1 attention).
+//!
 //! Windowed cross-attention with a lag embedding on the state tokens (paper eq. 1): queries of
 //! step t attend to the (k_τ + E^k_{t−τ}, v_τ + E^v_{t−τ}) of every state token of W(t).
 //!
