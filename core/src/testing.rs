@@ -15,6 +15,20 @@ pub fn rand(shape: &[usize], seed: u64) -> Tensor {
     })
 }
 
+/// Deterministic uniform [-1, 1) values from the same LCG, seeded directly (the attention
+/// microkernel tests' data; independent of `rand`'s seed mixing).
+pub fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
 /// max |a − b| / max(max |b|, 1e-3) (panics when the shapes differ).
 pub fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
     assert_eq!(a.shape(), b.shape());

@@ -225,17 +225,7 @@ pub(crate) fn go_parallel(items: usize, work: usize) -> bool {
 mod tests {
     use super::*;
 
-    fn data(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-            })
-            .collect()
-    }
+    use crate::testing::rand_vec as data;
 
     #[test]
     fn dot_matches_f64_at_every_tail_length() {
