@@ -30,6 +30,7 @@
 
 pub mod heads;
 pub mod history;
+pub(crate) mod per_head;
 pub mod sta;
 pub mod sta_step;
 pub(crate) mod step_simd;

@@ -2,9 +2,10 @@
 //! reassociated (prefix) form with its backward pass — no [T,T,N,N] tensor is ever built.
 
 use super::history::{shifted, History};
+use super::per_head::{for_each_head, spread, spread_in_few_jobs, sum_heads};
 use super::tiny_loops::{
-    add_into, axpy, dot, gemm_nn, gemm_nn_sum, gemm_nt, gemm_tn, go_parallel, multiversion, simd,
-    softmax_rows, softmax_rows_backward,
+    add_into, axpy, dot, gemm_nn, gemm_nn_sum, gemm_nt, gemm_tn, multiversion, simd, softmax_rows,
+    softmax_rows_backward,
 };
 use crate::tensor::zeroed_vec;
 use crate::Tensor;
@@ -620,14 +621,12 @@ pub fn sta_paper(x: StaInputs, k: usize) -> Tensor {
     let scale = history.scale(d.dk, d.ds);
     let mut out = vec![0.0f32; d.b * d.h * d.t * d.m * d.dv];
     let chunk = (d.t * d.m * d.dv).max(1);
-    let f = |i: usize, o: &mut [f32]| simd(|| paper_bh(&d, k, scale, &x.bh(&d, i), o));
-    if go_parallel(d.b * d.h, flops(&d, k) * 2) {
-        out.par_chunks_mut(chunk)
-            .enumerate()
-            .for_each(|(i, o)| f(i, o));
-    } else {
-        out.chunks_mut(chunk).enumerate().for_each(|(i, o)| f(i, o));
-    }
+    for_each_head(
+        out.par_chunks_mut(chunk).enumerate(),
+        spread(d.b * d.h, flops(&d, k) * 2),
+        || (),
+        |_, (i, o)| simd(|| paper_bh(&d, k, scale, &x.bh(&d, i), o)),
+    );
     Tensor::from_vec(out, &[d.b, d.h, d.t, d.m, d.dv])
 }
 
@@ -692,22 +691,17 @@ pub fn sta_forward(x: StaInputs, history: &History) -> (Tensor, StaSaved) {
         (d.t * d.m * d.ds).max(1),
         (d.t * d.m * d.n).max(1),
     );
-    let f = |i: usize, o: &mut [f32], cb: &mut [f32], pb: &mut [f32]| {
-        simd(|| prefix_fwd_bh(&d, hist, rc, scale, &x.bh(&d, i), o, cb, pb))
-    };
-    if go_parallel(bh, flops(&d, hist)) {
+    for_each_head(
         out.par_chunks_mut(co)
             .zip(c.par_chunks_mut(cc))
             .zip(prob.par_chunks_mut(cp))
-            .enumerate()
-            .for_each(|(i, ((o, cb), pb))| f(i, o, cb, pb));
-    } else {
-        out.chunks_mut(co)
-            .zip(c.chunks_mut(cc))
-            .zip(prob.chunks_mut(cp))
-            .enumerate()
-            .for_each(|(i, ((o, cb), pb))| f(i, o, cb, pb));
-    }
+            .enumerate(),
+        spread(bh, flops(&d, hist)),
+        || (),
+        |_, (i, ((o, cb), pb))| {
+            simd(|| prefix_fwd_bh(&d, hist, rc, scale, &x.bh(&d, i), o, cb, pb))
+        },
+    );
     (
         Tensor::from_vec(out, &[d.b, d.h, d.t, d.m, d.dv]),
         StaSaved { c, prob },
@@ -739,7 +733,6 @@ pub fn sta_backward(x: StaInputs, history: &History, saved: &StaSaved, dout: &Te
     let mut dk = zeroed_vec(k.numel());
     let mut ds = zeroed_vec(s.numel());
     let mut dv = zeroed_vec(v.numel());
-    let de_len = d.h * d.lags * d.n * d.ds;
     let head_e = d.lags * d.n * d.ds;
     let (cq, ck, cs, cv) = (
         (d.t * d.m * d.dk).max(1),
@@ -748,76 +741,33 @@ pub fn sta_backward(x: StaInputs, history: &History, saved: &StaSaved, dout: &Te
         (d.t * d.n * d.dv).max(1),
     );
     let (cc, cp, co) = (d.t * d.m * d.ds, d.t * d.m * d.n, d.t * d.m * d.dv);
-    let f = |i: usize, g: BhGrads, de: &mut [f32]| {
-        let hh = i % d.h;
-        simd(|| {
-            prefix_bwd_bh(
-                &d,
-                hist,
-                rc,
-                scale,
-                &x.bh(&d, i),
-                &saved.c[i * cc..(i + 1) * cc],
-                &saved.prob[i * cp..(i + 1) * cp],
-                &dout.data()[i * co..(i + 1) * co],
-                g,
-                &mut de[hh * head_e..(hh + 1) * head_e],
-            )
-        })
-    };
-    let de = if go_parallel(bh, 2 * flops(&d, hist)) {
-        let min_len = (bh / (2 * crate::threads::num_threads())).max(1);
+    // Each job accumulates dE of all heads (E is shared across the batch); the jobs' dE sum.
+    let de = sum_heads(
         dq.par_chunks_mut(cq)
             .zip(dk.par_chunks_mut(ck))
             .zip(ds.par_chunks_mut(cs))
             .zip(dv.par_chunks_mut(cv))
-            .enumerate()
-            .with_min_len(min_len)
-            .fold(
-                || vec![0.0f32; de_len],
-                |mut acc, (i, (((a, b), c), dd))| {
-                    f(
-                        i,
-                        BhGrads {
-                            dq: a,
-                            dk: b,
-                            ds: c,
-                            dv: dd,
-                        },
-                        &mut acc,
-                    );
-                    acc
-                },
-            )
-            .reduce(
-                || vec![0.0f32; de_len],
-                |mut x, y| {
-                    add_into(&mut x, &y);
-                    x
-                },
-            )
-    } else {
-        let mut acc = vec![0.0f32; de_len];
-        for (i, (((a, b), c), dd)) in dq
-            .chunks_mut(cq)
-            .zip(dk.chunks_mut(ck))
-            .zip(ds.chunks_mut(cs))
-            .zip(dv.chunks_mut(cv))
-            .enumerate()
-        {
-            f(
-                i,
-                BhGrads {
-                    dq: a,
-                    dk: b,
-                    ds: c,
-                    dv: dd,
-                },
-                &mut acc,
-            );
-        }
-        acc
-    };
+            .enumerate(),
+        spread_in_few_jobs(bh, 2 * flops(&d, hist)),
+        d.h * head_e,
+        |de, (i, (((dq, dk), ds), dv))| {
+            let hh = i % d.h;
+            simd(|| {
+                prefix_bwd_bh(
+                    &d,
+                    hist,
+                    rc,
+                    scale,
+                    &x.bh(&d, i),
+                    &saved.c[i * cc..(i + 1) * cc],
+                    &saved.prob[i * cp..(i + 1) * cp],
+                    &dout.data()[i * co..(i + 1) * co],
+                    BhGrads { dq, dk, ds, dv },
+                    &mut de[hh * head_e..(hh + 1) * head_e],
+                )
+            })
+        },
+    );
     StaGrads {
         dq: Tensor::from_vec(dq, q.shape()),
         dk: Tensor::from_vec(dk, k.shape()),

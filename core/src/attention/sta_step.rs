@@ -15,8 +15,9 @@
 //! (`sta::sta_forward`), so training and inference agree.
 
 use super::history::{shifted, History};
+use super::per_head::{for_each_head, spread, Spread};
 use super::step_simd::{gemm, gemm_segs, softmax_scaled, transpose, Seg};
-use super::tiny_loops::{gemm_nn, gemm_nt, go_parallel, multiversion, simd, softmax_rows};
+use super::tiny_loops::{gemm_nn, gemm_nt, multiversion, simd, softmax_rows};
 use crate::Tensor;
 use rayon::prelude::*;
 
@@ -279,40 +280,40 @@ impl StaCache {
         let (e, erev, scale, cap, plan, rows) = (
             &self.e, &self.erev, self.scale, self.cap, self.plan, self.rows,
         );
-        let nds = c.n * c.ds;
-        let f = |i: usize, st: &mut HeadState, o: &mut [f32]| {
-            let hh = i % c.heads;
-            let x = HeadIn {
-                q: &q.data()[i * c.m * c.dk..(i + 1) * c.m * c.dk],
-                k: &k.data()[i * c.n * c.dk..(i + 1) * c.n * c.dk],
-                s: &s.data()[i * c.n * c.ds..(i + 1) * c.n * c.ds],
-                v: &v.data()[i * c.n * c.dv..(i + 1) * c.n * c.dv],
-            };
-            let e_h = &e[hh * rows * nds..(hh + 1) * rows * nds];
-            match c.strategy {
-                StaStrategy::Prefix | StaStrategy::Unbounded => {
-                    let er = &erev[hh * 2 * plan.rc * nds..(hh + 1) * 2 * plan.rc * nds];
-                    simd(|| fast_step_head(&c, &plan, cap, scale, e_h, er, st, &x, o))
-                }
-                _ => simd(|| step_head(&c, &plan, cap, scale, e_h, st, &x, o)),
-            }
-        };
         let work = c.batch * c.heads * c.m * c.n * c.ds * (plan.rc + 6);
         let chunk = (c.m * c.dv).max(1);
         // Heads of one environment are too small to split well: threads only from B ≥ 2.
-        if c.batch >= PAR_MIN_BATCH && go_parallel(c.batch * c.heads, work) {
+        let how = if c.batch >= PAR_MIN_BATCH {
+            spread(c.batch * c.heads, work)
+        } else {
+            Spread::Serial
+        };
+        let nds = c.n * c.ds;
+        for_each_head(
             self.heads
                 .par_iter_mut()
                 .zip(out.par_chunks_mut(chunk))
-                .enumerate()
-                .for_each(|(i, (st, o))| f(i, st, o));
-        } else {
-            self.heads
-                .iter_mut()
-                .zip(out.chunks_mut(chunk))
-                .enumerate()
-                .for_each(|(i, (st, o))| f(i, st, o));
-        }
+                .enumerate(),
+            how,
+            || (),
+            |_, (i, (st, o))| {
+                let hh = i % c.heads;
+                let x = HeadIn {
+                    q: &q.data()[i * c.m * c.dk..(i + 1) * c.m * c.dk],
+                    k: &k.data()[i * c.n * c.dk..(i + 1) * c.n * c.dk],
+                    s: &s.data()[i * c.n * c.ds..(i + 1) * c.n * c.ds],
+                    v: &v.data()[i * c.n * c.dv..(i + 1) * c.n * c.dv],
+                };
+                let e_h = &e[hh * rows * nds..(hh + 1) * rows * nds];
+                match c.strategy {
+                    StaStrategy::Prefix | StaStrategy::Unbounded => {
+                        let er = &erev[hh * 2 * plan.rc * nds..(hh + 1) * 2 * plan.rc * nds];
+                        simd(|| fast_step_head(&c, &plan, cap, scale, e_h, er, st, &x, o))
+                    }
+                    _ => simd(|| step_head(&c, &plan, cap, scale, e_h, st, &x, o)),
+                }
+            },
+        );
     }
 }
 

@@ -212,15 +212,6 @@ pub(crate) fn softmax_rows_backward(p: &[f32], g: &mut [f32], cols: usize) {
 
 pub(crate) use crate::cpu::simd::{has_avx512, multiversion, simd};
 
-/// True when a kernel with `items` independent parts and `work` total flops should use rayon.
-#[inline(always)]
-pub(crate) fn go_parallel(items: usize, work: usize) -> bool {
-    items >= 2
-        && work >= 200_000
-        && !crate::threads::in_worker()
-        && crate::threads::num_threads() > 1
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

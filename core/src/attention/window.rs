@@ -10,8 +10,9 @@
 //! over the window's columns only; the forward keeps the row log-sum-exp, and the backward
 //! recomputes P from it and is five GEMMs per block (see `window_attention_backward`).
 
+use super::per_head::{for_each_head, spread, Spread};
 use super::step_simd::{self, gemm_segs, softmax_scaled, Seg};
-use super::tiny_loops::{dot, go_parallel, simd};
+use super::tiny_loops::{dot, simd};
 use crate::ops::fastmath::exp_f32;
 use crate::Tensor;
 use rayon::prelude::*;
@@ -179,18 +180,14 @@ pub fn window_attention_forward(
     };
     let (co, cl) = ((tl * m * dv).max(1), (tl * m).max(1));
     let work = b * h * tl * (history.min(tl) + 1) * m * n * (dk + dv);
-    if go_parallel(b * h, work) {
+    for_each_head(
         out.par_chunks_mut(co)
             .zip(lse.par_chunks_mut(cl))
-            .enumerate()
-            .for_each_init(scratch, |w, (i, (o, l))| simd(|| f(w, i, o, l)));
-    } else {
-        let mut w = scratch();
-        out.chunks_mut(co)
-            .zip(lse.chunks_mut(cl))
-            .enumerate()
-            .for_each(|(i, (o, l))| simd(|| f(&mut w, i, o, l)));
-    }
+            .enumerate(),
+        spread(b * h, work),
+        scratch,
+        |w, (i, (o, l))| simd(|| f(w, i, o, l)),
+    );
     (
         Tensor::from_vec(out, &[b, h, tl, m, dv]),
         Tensor::from_vec(lse, &[b, h, tl, m]),
@@ -303,20 +300,15 @@ pub fn window_attention_backward(
         (tl * n * dv).max(1),
     );
     let work = 2 * b * h * tl * (history.min(tl) + 1) * m * n * (dk + dv);
-    if go_parallel(b * h, work) {
+    for_each_head(
         dq.par_chunks_mut(cq)
             .zip(dkk.par_chunks_mut(ck))
             .zip(dvv.par_chunks_mut(cv))
-            .enumerate()
-            .for_each_init(scratch, |w, (i, ((a, bb), c))| simd(|| f(w, i, a, bb, c)));
-    } else {
-        let mut w = scratch();
-        dq.chunks_mut(cq)
-            .zip(dkk.chunks_mut(ck))
-            .zip(dvv.chunks_mut(cv))
-            .enumerate()
-            .for_each(|(i, ((a, bb), c))| simd(|| f(&mut w, i, a, bb, c)));
-    }
+            .enumerate(),
+        spread(b * h, work),
+        scratch,
+        |w, (i, ((a, bb), c))| simd(|| f(w, i, a, bb, c)),
+    );
     (
         Tensor::from_vec(dq, q.shape()),
         Tensor::from_vec(dkk, k.shape()),
@@ -389,7 +381,6 @@ pub struct KvCache {
     kt_ring: Vec<f32>,
     v_ring: Vec<f32>,
     steps: Vec<usize>,
-    scratch: Vec<f32>,
 }
 
 impl KvCache {
@@ -414,7 +405,6 @@ impl KvCache {
             kt_ring: vec![0.0; batch * heads * cap * keys * dk],
             v_ring: vec![0.0; batch * heads * cap * keys * dv],
             steps: vec![0; batch],
-            scratch: Vec::new(),
         }
     }
 
@@ -494,23 +484,22 @@ impl KvCache {
             (m * dv).max(1),
         );
         let work = b * h * (history + 1) * m * nk * (dk + dv);
-        if b >= 2 && go_parallel(b * h, work) {
+        // One environment's heads are too small to split well: threads only from B ≥ 2.
+        let how = if b >= 2 {
+            spread(b * h, work)
+        } else {
+            Spread::Serial
+        };
+        for_each_head(
             self.kt_ring
                 .par_chunks_mut(ck)
                 .zip(self.v_ring.par_chunks_mut(cv))
                 .zip(out.par_chunks_mut(co))
-                .enumerate()
-                .for_each_init(Vec::new, |sc, (i, ((kr, vr), o))| f(i, kr, vr, o, sc));
-        } else {
-            let mut sc = std::mem::take(&mut self.scratch);
-            self.kt_ring
-                .chunks_mut(ck)
-                .zip(self.v_ring.chunks_mut(cv))
-                .zip(out.chunks_mut(co))
-                .enumerate()
-                .for_each(|(i, ((kr, vr), o))| f(i, kr, vr, o, &mut sc));
-            self.scratch = sc;
-        }
+                .enumerate(),
+            how,
+            || Vec::with_capacity(m * width),
+            |sc, (i, ((kr, vr), o))| f(i, kr, vr, o, sc),
+        );
         for s in &mut self.steps {
             *s += 1;
         }
