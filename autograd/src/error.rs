@@ -3,17 +3,10 @@
 /// Errors from `crosta-autograd`.
 #[derive(Debug, thiserror::Error)]
 pub enum AutogradError {
-    /// A file could not be read or written.
-    #[error("{path}: {cause}")]
-    Io {
-        path: String,
-        /// The underlying error (in the message, deliberately not a `source()`: `anyhow`'s
-        /// `{:#}` would print it twice).
-        cause: std::io::Error,
-    },
-    /// A safetensors file that cannot be parsed (truncated, corrupt header, …).
-    #[error("{path}: not a valid safetensors file: {detail}")]
-    Corrupt { path: String, detail: String },
+    /// A file that cannot be read or written, or a safetensors file that is malformed or
+    /// holds a tensor with another dtype ([`crosta_core::io`]); it names the file itself.
+    #[error(transparent)]
+    File(#[from] crosta_core::io::FileError),
     /// A tensor the model needs is missing from the file.
     #[error("{path}: tensor '{name}' is missing")]
     MissingTensor { path: String, name: String },
@@ -28,27 +21,9 @@ pub enum AutogradError {
         expected: Vec<usize>,
         found: Vec<usize>,
     },
-    /// A tensor stored with another dtype.
-    #[error("{path}: tensor '{name}' has dtype {found}, expected {expected}")]
-    DtypeMismatch {
-        path: String,
-        name: String,
-        expected: String,
-        found: String,
-    },
     /// Metadata that is missing or malformed.
     #[error("{path}: metadata: {detail}")]
     Metadata { path: String, detail: String },
-    /// The same tensor name given twice to one writer.
-    #[error("{path}: tensor '{name}' given twice")]
-    DuplicateTensor { path: String, name: String },
-    /// A tensor name the format reserves or that cannot be stored.
-    #[error("{path}: invalid tensor name '{name}': {detail}")]
-    InvalidName {
-        path: String,
-        name: String,
-        detail: String,
-    },
     /// Optimizer state that does not fit the optimizer or the parameters.
     #[error("{path}: optimizer state: {detail}")]
     OptimState { path: String, detail: String },

@@ -5,8 +5,9 @@
 //! scalars (type, step counters, hyperparameters) in the safetensors metadata.
 
 use crate::error::{AutogradError, Result};
-use crate::io::{SafeFile, SafeWriter, TensorEntry, OPTIM_PREFIX};
 use crate::params::{Param, ParamStore, PAR_MIN_ELEMENTS};
+use crate::params_io::OPTIM_PREFIX;
+use crosta_core::io::{SafeFile, SafeWriter, TensorEntry};
 use crosta_core::Tensor;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -755,7 +756,7 @@ pub fn save_checkpoint(
     for (name, t) in &state {
         w.add(name.clone(), TensorEntry::F32(t));
     }
-    w.write_atomic(path)
+    Ok(w.write_atomic(path)?)
 }
 
 /// Loads a checkpoint written by [`save_checkpoint`] into `store` and `optim` (all or

@@ -3,9 +3,9 @@
 //!
 //! Needs the ManiSkill venv python with torch + safetensors; skipped with a note otherwise.
 
-use crosta_autograd::io::{SafeFile, SafeWriter};
 use crosta_autograd::optim::{clip_grad_norm, AdamW, Optimizer, Sgd};
 use crosta_autograd::{ParamId, ParamStore};
+use crosta_core::io::{SafeFile, SafeWriter};
 use crosta_core::{Tensor, TensorU8};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -157,7 +157,7 @@ fn interop_optimizers_match_torch() {
         .meta("lr", lr.to_string())
         .meta("wd", wd.to_string());
     for (n, g) in names.iter().zip(&grads) {
-        w.add(n.clone(), crosta_autograd::io::TensorEntry::F32(g));
+        w.add(n.clone(), crosta_core::io::TensorEntry::F32(g));
     }
     w.write_atomic(&src).unwrap();
     run_py(&py, OPTIM, &[&src, &dst]);

@@ -1,4 +1,5 @@
-//! `crosta-core`: the tensor type and the CPU kernels every other crate builds on.
+//! `crosta-core`: the tensor type and the CPU kernels every other crate builds on, and the
+//! file I/O (atomic writes, safetensors) they all share.
 //!
 //! Conventions: constructors from outside data return `Result`; kernels assume shapes were
 //! validated by their caller and panic with a message naming the op and both shapes otherwise.
@@ -8,6 +9,7 @@ pub mod attention;
 pub mod block_cache;
 pub mod cpu;
 pub mod error;
+pub mod io;
 pub mod ops;
 pub mod rng;
 pub mod spec;

@@ -19,7 +19,11 @@ pub enum ModelError {
         /// `anyhow`'s `{:#}` does not print it twice).
         cause: std::io::Error,
     },
-    /// A safetensors-level error (corrupt file, wrong dtype, …); it names the file itself.
+    /// A file-level error (unreadable or corrupt safetensors file, wrong dtype, …); it names
+    /// the file itself.
+    #[error(transparent)]
+    File(#[from] crosta_core::io::FileError),
+    /// A parameter-store or optimizer-state error; it names the file itself.
     #[error(transparent)]
     Autograd(#[from] AutogradError),
     /// A `manifest.json` that cannot be parsed or is inconsistent with itself.

@@ -6,7 +6,7 @@ pub mod error;
 
 pub use error::{ModelError, Result};
 
-pub use crosta_autograd::atomic_file;
+pub use crosta_core::io::atomic_file;
 pub mod checkpoint;
 pub mod config;
 pub mod encoder;

@@ -16,7 +16,8 @@
 
 use crate::data::Dataset;
 use crate::error::{pstr, ModelError, Result};
-use crosta_autograd::{Graph, SafeFile, Var};
+use crosta_autograd::{Graph, Var};
+use crosta_core::io::SafeFile;
 use crosta_core::{EnvSpec, Tensor};
 
 /// Name prefix of the normalizer's tensors in a checkpoint.

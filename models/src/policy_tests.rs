@@ -602,13 +602,13 @@ fn checkpoint_roundtrip_all_archs() {
 
 #[test]
 fn checkpoint_errors() {
-    use crosta_autograd::SafeWriter;
+    use crosta_core::io::SafeWriter;
     let dir = tempfile::tempdir().unwrap();
     let spec = state_spec();
     let p = build_policy(&tiny(Arch::Sta), &spec, 9).unwrap();
     let good = dir.path().join("good.safetensors");
     save_policy(&good, &*p, &BTreeMap::new()).unwrap();
-    let file = crosta_autograd::SafeFile::open(&good).unwrap();
+    let file = crosta_core::io::SafeFile::open(&good).unwrap();
     let meta = file.metadata();
     let tensors: Vec<(String, Tensor)> = p
         .params()
@@ -755,7 +755,7 @@ fn checkpoint_roundtrip_with_normalizer() {
         let p = normalized(arch, &spec, 12);
         let path = dir.path().join(format!("{}.safetensors", arch.name()));
         save_policy(&path, &p, &BTreeMap::new()).unwrap();
-        let names = crosta_autograd::SafeFile::open(&path).unwrap().names();
+        let names = crosta_core::io::SafeFile::open(&path).unwrap().names();
         let stats: Vec<&String> = names
             .iter()
             .filter(|n| n.starts_with("normalizer."))
@@ -796,13 +796,13 @@ type Named = Vec<(String, Tensor)>;
 /// Bad normalizer tensors in a checkpoint: one-line errors naming the tensor.
 #[test]
 fn checkpoint_normalizer_errors() {
-    use crosta_autograd::SafeWriter;
+    use crosta_core::io::SafeWriter;
     let dir = tempfile::tempdir().unwrap();
     let spec = state_spec();
     let p = normalized(Arch::Sta, &spec, 3);
     let good = dir.path().join("good.safetensors");
     save_policy(&good, &p, &BTreeMap::new()).unwrap();
-    let file = crosta_autograd::SafeFile::open(&good).unwrap();
+    let file = crosta_core::io::SafeFile::open(&good).unwrap();
     let meta = file.metadata();
     let tensors: Named = file
         .names()

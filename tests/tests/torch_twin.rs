@@ -7,7 +7,8 @@
 //!
 //! Skips (prints a note, passes) when the venv python or torch/safetensors is missing.
 
-use crosta_autograd::{Graph, Optimizer, SafeFile, SafeWriter};
+use crosta_autograd::{Graph, Optimizer};
+use crosta_core::io::{SafeFile, SafeWriter};
 use crosta_core::rng::{normal_tensor, Rng};
 use crosta_core::{CameraSpec, EnvSpec, Tensor, TensorU8};
 use crosta_models::{build_policy, load_policy, save_policy, Arch, ModelConfig, Policy};

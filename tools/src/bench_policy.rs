@@ -248,7 +248,7 @@ fn write_ort_check(policy: &dyn Policy, b: usize, steps: usize, path: &Path) -> 
     let pro = crosta_core::Tensor::from_vec(pro, &[b, steps, p]);
     let ext = crosta_core::Tensor::from_vec(ext, &[b, steps, e]);
     let act = crosta_core::Tensor::from_vec(act, &[b, steps, a]);
-    let mut w = crosta_autograd::SafeWriter::new()
+    let mut w = crosta_core::io::SafeWriter::new()
         .f32("proprio", &pro)
         .f32("actions", &act);
     if e > 0 {
@@ -619,7 +619,7 @@ mod tests {
         let path = dir.join("check.safetensors");
         let (b, steps) = (2, 5);
         write_ort_check(policy.as_ref(), b, steps, &path).unwrap();
-        let f = crosta_autograd::SafeFile::open(&path).unwrap();
+        let f = crosta_core::io::SafeFile::open(&path).unwrap();
         let (pro, ext, act) = (
             f.f32("proprio").unwrap(),
             f.f32("extero").unwrap(),

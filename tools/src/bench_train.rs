@@ -24,7 +24,8 @@
 
 use crate::pyenv::{find_python, has_torch};
 use anyhow::{bail, Context, Result};
-use crosta_autograd::{AdamW, SafeWriter};
+use crosta_autograd::AdamW;
+use crosta_core::io::SafeWriter;
 use crosta_core::{EnvSpec, TensorU8};
 use crosta_models::train::{synthetic_batch, temporal_mask, train_step, TrainConfig};
 use crosta_models::{build_policy, save_policy, Arch, ModelConfig};

@@ -13,7 +13,7 @@
 //! cases run as subprocesses under [`CLI_MEM_LIMIT`]. The seed is [`SEED`], or
 //! `CROSTA_FUZZ_SEED` when set (the failing case's message names its seed and index).
 
-use crosta_autograd::{SafeFile, SafeWriter};
+use crosta_core::io::{SafeFile, SafeWriter};
 use crosta_core::{Tensor, TensorU8};
 use crosta_models::data::Dataset;
 use crosta_models::train::Trainer;

@@ -13,7 +13,8 @@
 //! Skips (prints a note, passes) when the venv python with torch + safetensors, or its
 //! torchrun, is missing — like the other twin tests (`tests/tests/torch_twin.rs`).
 
-use crosta_autograd::{Graph, SafeFile, SafeWriter};
+use crosta_autograd::Graph;
+use crosta_core::io::{SafeFile, SafeWriter};
 use crosta_core::{Tensor, TensorU8};
 use crosta_models::data::Dataset;
 use crosta_models::{build_policy, load_policy, save_policy, Arch, ModelConfig, SeqBatch};

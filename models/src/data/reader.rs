@@ -5,7 +5,7 @@ use super::manifest::{Manifest, FORMAT_VERSION};
 use super::record::{Episode, EpisodeMeta};
 use super::{meta_key, tensor_name};
 use crate::error::{pstr, ModelError, Result};
-use crosta_autograd::SafeFile;
+use crosta_core::io::SafeFile;
 use crosta_core::EnvSpec;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};

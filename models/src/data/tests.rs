@@ -3,7 +3,7 @@
 
 use super::*;
 use crate::error::ModelError;
-use crosta_autograd::{AutogradError, SafeFile, SafeWriter, TensorEntry};
+use crosta_core::io::{FileError, SafeFile, SafeWriter, TensorEntry};
 use crosta_core::{CameraSpec, EnvSpec, Tensor, TensorU8};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -407,7 +407,7 @@ fn data_corrupt_or_missing_shards_are_clear_errors() {
     std::fs::write(&p, &bytes[..bytes.len() - 10]).unwrap();
     let e = err(&d);
     assert!(
-        matches!(&e, ModelError::Autograd(AutogradError::Corrupt { path, .. }) if path.ends_with("shard-00001.safetensors")),
+        matches!(&e, ModelError::File(FileError::Corrupt { path, .. }) if path.ends_with("shard-00001.safetensors")),
         "{e}"
     );
 

@@ -6,7 +6,7 @@ use super::reader::Dataset;
 use super::record::EpisodeRecord;
 use super::{is_temp_name, meta_key, parse_shard_name, shard_file_name, tensor_name};
 use crate::error::{io_err, pstr, ModelError, Result};
-use crosta_autograd::{SafeWriter, TensorEntry};
+use crosta_core::io::{SafeWriter, TensorEntry};
 use crosta_core::{EnvSpec, TensorU8};
 use std::path::{Path, PathBuf};
 

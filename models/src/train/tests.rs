@@ -11,7 +11,7 @@ use crate::factory::build_policy;
 use crate::normalize::{Affine, Normalizer};
 use crate::normalized_policy::NormalizedPolicy;
 use crate::policy::Policy;
-use crosta_autograd::SafeFile;
+use crosta_core::io::SafeFile;
 use crosta_core::rng::{normal_tensor, Rng};
 use crosta_core::{EnvSpec, Tensor};
 use std::collections::BTreeMap;
@@ -683,7 +683,7 @@ fn resume_uses_the_stored_statistics() {
 
 #[test]
 fn resume_of_a_run_from_before_normalization_stays_unnormalized() {
-    use crosta_autograd::SafeWriter;
+    use crosta_core::io::SafeWriter;
     let d = tempfile::tempdir().unwrap();
     let ds = write_ds(&d.path().join("ds"), standard_eps());
     let mut c = cfg(6);

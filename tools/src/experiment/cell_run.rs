@@ -13,7 +13,7 @@ use super::reuse;
 use super::spec::{EvalVariant, Spec};
 use super::state::{cell_state, eval_settings, TRAIN_SHARE};
 use anyhow::{Context, Result};
-use crosta_autograd::SafeFile;
+use crosta_core::io::SafeFile;
 use crosta_models::data::{Dataset, DatasetStats};
 use crosta_models::train::{Trainer, ValFn, BEST_CKPT, LAST_CKPT};
 use crosta_models::{build_policy, load_policy, ModelError, Policy};

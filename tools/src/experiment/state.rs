@@ -6,7 +6,7 @@ use super::records::{
     read_json, EvalRecord, TrainRecord, CELL_FILE, EVAL_DIR, RUN_DIR, TRAIN_FILE,
 };
 use super::spec::{EvalVariant, Spec};
-use crosta_autograd::SafeFile;
+use crosta_core::io::SafeFile;
 use crosta_models::train::{read_metrics, LAST_CKPT, METRICS_FILE};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};

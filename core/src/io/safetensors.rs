@@ -1,23 +1,23 @@
-//! Safetensors I/O: an atomic writer for f32/u8 tensors plus string metadata, a validating
-//! memory-mapped reader, and strict `ParamStore::save` / `ParamStore::load`.
+//! Safetensors files: an atomic writer for f32/u8 tensors plus string metadata
+//! ([`SafeWriter`]) and a validating memory-mapped reader ([`SafeFile`]). Model parameters,
+//! optimizer state, checkpoints and dataset shards are all such files.
 //!
 //! Files are plain safetensors (little-endian, C order), readable by `safetensors.torch`.
 //! Every error names the file; tensor errors also name the tensor and what was expected/found.
+//! Sizes are checked before anything is allocated (header length against the file length and
+//! the format's limit; offsets against the data on open).
 
-use crate::error::{AutogradError, Result};
-use crate::params::{ParamId, ParamStore};
-use crosta_core::{Tensor, TensorU8};
+use super::error::FileError;
+use crate::{Tensor, TensorU8};
+use ::safetensors::tensor::Metadata;
+use ::safetensors::{Dtype, SafeTensors};
 use memmap2::Mmap;
-use safetensors::tensor::Metadata;
-use safetensors::{Dtype, SafeTensors};
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
-/// Tensor names with this prefix hold optimizer state; `ParamStore::load` ignores them.
-pub const OPTIM_PREFIX: &str = "optim.";
+type Result<T, E = FileError> = std::result::Result<T, E>;
 
 /// The JSON key safetensors reserves for the metadata map.
 const METADATA_KEY: &str = "__metadata__";
@@ -29,15 +29,15 @@ fn pstr(path: &Path) -> String {
     path.display().to_string()
 }
 
-fn io_err(path: &Path, cause: std::io::Error) -> AutogradError {
-    AutogradError::Io {
+fn io_err(path: &Path, cause: std::io::Error) -> FileError {
+    FileError::Io {
         path: pstr(path),
         cause,
     }
 }
 
-fn corrupt(path: &Path, detail: impl Into<String>) -> AutogradError {
-    AutogradError::Corrupt {
+fn corrupt(path: &Path, detail: impl Into<String>) -> FileError {
+    FileError::Corrupt {
         path: pstr(path),
         detail: detail.into(),
     }
@@ -174,14 +174,14 @@ impl<'a> SafeWriter<'a> {
         for &i in &order {
             let (name, e) = &self.entries[i];
             if name == METADATA_KEY {
-                return Err(AutogradError::InvalidName {
+                return Err(FileError::InvalidName {
                     path: pstr(path),
                     name: name.clone(),
                     detail: "the name is reserved for the metadata map".into(),
                 });
             }
             if map.contains_key(name) {
-                return Err(AutogradError::DuplicateTensor {
+                return Err(FileError::DuplicateTensor {
                     path: pstr(path),
                     name: name.clone(),
                 });
@@ -212,11 +212,11 @@ impl<'a> SafeWriter<'a> {
         Ok((bytes, order))
     }
 
-    /// Writes the file atomically ([`crate::atomic_file`]).
+    /// Writes the file atomically ([`super::atomic_file`]).
     pub fn write_atomic(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
         let (header, order) = self.header(path)?;
-        crate::atomic_file::write_atomic_with(path, |w| {
+        super::atomic_file::write_atomic_with(path, |w| {
             w.write_all(&(header.len() as u64).to_le_bytes())?;
             w.write_all(&header)?;
             for &i in &order {
@@ -262,7 +262,7 @@ impl std::fmt::Debug for SafeFile {
 }
 
 impl SafeFile {
-    /// Opens and validates `path`; any malformation gives `AutogradError::Corrupt`.
+    /// Opens and validates `path`; any malformation gives `FileError::Corrupt`.
     pub fn open(path: impl AsRef<Path>) -> Result<SafeFile> {
         let path = path.as_ref();
         let mut file = File::open(path).map_err(|e| io_err(path, e))?;
@@ -295,7 +295,7 @@ impl SafeFile {
         let mmap = unsafe { Mmap::map(&file) }.map_err(|e| io_err(path, e))?;
         let (n, meta) = SafeTensors::read_metadata(&mmap).map_err(|e| {
             let hint = match e {
-                safetensors::SafeTensorError::MetadataIncompleteBuffer => {
+                ::safetensors::SafeTensorError::MetadataIncompleteBuffer => {
                     " (the tensors' offsets do not end at the end of the file: truncated or \
                      padded file?)"
                 }
@@ -337,10 +337,10 @@ impl SafeFile {
             .unwrap_or_default()
     }
 
-    fn info(&self, name: &str) -> Result<&safetensors::tensor::TensorInfo> {
+    fn info(&self, name: &str) -> Result<&::safetensors::tensor::TensorInfo> {
         self.meta
             .info(name)
-            .ok_or_else(|| AutogradError::MissingTensor {
+            .ok_or_else(|| FileError::MissingTensor {
                 path: pstr(&self.path),
                 name: name.to_string(),
             })
@@ -360,7 +360,7 @@ impl SafeFile {
     fn bytes_of(&self, name: &str, expected: &str, accept: &[Dtype]) -> Result<(&[u8], &[usize])> {
         let info = self.info(name)?;
         if !accept.contains(&info.dtype) {
-            return Err(AutogradError::DtypeMismatch {
+            return Err(FileError::DtypeMismatch {
                 path: pstr(&self.path),
                 name: name.to_string(),
                 expected: expected.to_string(),
@@ -386,8 +386,8 @@ impl SafeFile {
         name: &str,
         data: Vec<T>,
         shape: &[usize],
-    ) -> Result<crosta_core::TensorOf<T>> {
-        crosta_core::TensorOf::new(data, shape).map_err(|e| {
+    ) -> Result<crate::TensorOf<T>> {
+        crate::TensorOf::new(data, shape).map_err(|e| {
             corrupt(
                 &self.path,
                 format!("tensor '{name}' with shape {shape:?}: {e}"),
@@ -417,114 +417,13 @@ impl SafeFile {
     }
 }
 
-impl ParamStore {
-    /// Writes every parameter (by name) and `metadata` to `path` atomically.
-    pub fn save(&self, path: impl AsRef<Path>, metadata: &BTreeMap<String, String>) -> Result<()> {
-        let mut w = SafeWriter::new().metadata(metadata);
-        for (_, p) in self.iter() {
-            w.add(p.name.clone(), TensorEntry::F32(&p.value));
-        }
-        w.write_atomic(path)
-    }
-
-    /// Loads every parameter from `path` (strict: all present, same shapes, no unknown tensors
-    /// except names starting with [`OPTIM_PREFIX`]); returns the file's metadata.
-    /// Nothing changes unless the whole file fits. Gradient accumulators are cleared.
-    pub fn load(&mut self, path: impl AsRef<Path>) -> Result<BTreeMap<String, String>> {
-        let file = SafeFile::open(path)?;
-        self.load_from(&file)?;
-        Ok(file.metadata())
-    }
-
-    /// Like [`ParamStore::load`] from an already opened file.
-    pub fn load_from(&mut self, file: &SafeFile) -> Result<()> {
-        self.load_from_allowing(file, &[])
-    }
-
-    /// Like [`ParamStore::load_from`], also accepting tensors whose names start with one of
-    /// `other_prefixes` (data that the caller reads itself, e.g. `normalizer.` statistics).
-    pub fn load_from_allowing(&mut self, file: &SafeFile, other_prefixes: &[&str]) -> Result<()> {
-        let values = self.read_params_allowing(file, other_prefixes)?;
-        self.apply_params(values);
-        Ok(())
-    }
-
-    /// Validates `file` against this store and reads every parameter, changing nothing.
-    pub(crate) fn read_params(&self, file: &SafeFile) -> Result<Vec<(ParamId, Tensor)>> {
-        self.read_params_allowing(file, &[])
-    }
-
-    /// [`ParamStore::read_params`], tolerating extra tensors under `other_prefixes`.
-    fn read_params_allowing(
-        &self,
-        file: &SafeFile,
-        other_prefixes: &[&str],
-    ) -> Result<Vec<(ParamId, Tensor)>> {
-        let path = pstr(file.path());
-        let mut values = Vec::with_capacity(self.len());
-        for (id, p) in self.iter() {
-            if !file.contains(&p.name) {
-                return Err(AutogradError::MissingTensor {
-                    path,
-                    name: p.name.clone(),
-                });
-            }
-            let shape = file.shape(&p.name)?;
-            if shape != p.value.shape() {
-                return Err(AutogradError::ShapeMismatch {
-                    path,
-                    name: p.name.clone(),
-                    expected: p.value.shape().to_vec(),
-                    found: shape,
-                });
-            }
-            values.push((id, file.f32(&p.name)?));
-        }
-        for name in file.names() {
-            let allowed = name.starts_with(OPTIM_PREFIX)
-                || other_prefixes.iter().any(|p| name.starts_with(p));
-            if self.id(&name).is_none() && !allowed {
-                return Err(AutogradError::UnexpectedTensor { path, name });
-            }
-        }
-        Ok(values)
-    }
-
-    /// Installs values read by `read_params` and clears gradients.
-    pub(crate) fn apply_params(&mut self, values: Vec<(ParamId, Tensor)>) {
-        for (id, t) in values {
-            let p = self.get_mut(id);
-            p.value = Arc::new(t);
-            p.grad = None;
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::AutogradError as E;
+    use FileError as E;
 
     fn tmp() -> tempfile::TempDir {
         tempfile::tempdir().expect("tempdir")
-    }
-
-    fn sample_store() -> ParamStore {
-        let mut s = ParamStore::new();
-        s.add(
-            "blocks.0.q.weight",
-            Tensor::from_fn(&[3, 4], |i| i as f32 * 0.25 - 1.0),
-        );
-        s.add("blocks.0.q.bias", Tensor::from_fn(&[3], |i| -(i as f32)));
-        s.add("scale", Tensor::scalar(3.5));
-        s
-    }
-
-    fn meta() -> BTreeMap<String, String> {
-        let mut m = BTreeMap::new();
-        m.insert("config".to_string(), "{\"width\": 128}".to_string());
-        m.insert("format".to_string(), "1".to_string());
-        m
     }
 
     #[test]
@@ -550,23 +449,6 @@ mod tests {
         assert_eq!(f.u8_view("rgb.front").unwrap().0, img.data());
         assert_eq!(f.shape("rgb.front").unwrap(), vec![2, 2, 3]);
         assert_eq!(f.dtype("a").unwrap(), "F32");
-
-        let store = sample_store();
-        let q = d.path().join("params.safetensors");
-        store.save(&q, &meta()).unwrap();
-        let mut fresh = ParamStore::new();
-        fresh.add("blocks.0.q.weight", Tensor::zeros(&[3, 4]));
-        fresh.add("blocks.0.q.bias", Tensor::zeros(&[3]));
-        fresh.add("scale", Tensor::zeros(&[]));
-        let id = fresh.id("scale").unwrap();
-        fresh.accumulate_one(id, &Tensor::scalar(1.0));
-        let m = fresh.load(&q).unwrap();
-        assert_eq!(m, meta());
-        for ((_, a), (_, b)) in store.iter().zip(fresh.iter()) {
-            assert_eq!(a.name, b.name);
-            assert_eq!(*a.value, *b.value);
-            assert!(b.grad.is_none());
-        }
         // the plain helper
         let r = d.path().join("plain.safetensors");
         save_safetensors(&r, &[("x", &a)], &BTreeMap::new()).unwrap();
@@ -576,44 +458,8 @@ mod tests {
     }
 
     #[test]
-    fn io_missing_extra_shape_dtype_errors() {
+    fn io_dtype_mismatch_and_missing_tensor_errors() {
         let d = tmp();
-        let p = d.path().join("m.safetensors");
-        sample_store().save(&p, &BTreeMap::new()).unwrap();
-
-        // missing: the model has a parameter the file lacks
-        let mut s = sample_store();
-        s.add("extra.param", Tensor::zeros(&[2]));
-        match s.load(&p) {
-            Err(E::MissingTensor { name, path }) => {
-                assert_eq!(name, "extra.param");
-                assert!(path.contains("m.safetensors"));
-            }
-            r => panic!("expected MissingTensor, got {r:?}"),
-        }
-        // extra: the file has a tensor the model lacks
-        let mut s = ParamStore::new();
-        s.add("blocks.0.q.weight", Tensor::zeros(&[3, 4]));
-        s.add("blocks.0.q.bias", Tensor::zeros(&[3]));
-        let err = s.load(&p).unwrap_err();
-        assert!(
-            matches!(&err, E::UnexpectedTensor { name, .. } if name == "scale"),
-            "{err:?}"
-        );
-        // nothing was changed by the failed load
-        assert_eq!(s.value(ParamId(0)), &Tensor::zeros(&[3, 4]));
-        // shape mismatch names both shapes
-        let mut s = sample_store();
-        *s.get_mut(ParamId(0)) = crate::Param {
-            name: "blocks.0.q.weight".into(),
-            value: Arc::new(Tensor::zeros(&[4, 3])),
-            grad: None,
-        };
-        let msg = s.load(&p).unwrap_err().to_string();
-        assert!(msg.contains("blocks.0.q.weight"), "{msg}");
-        assert!(msg.contains("[3, 4]") && msg.contains("[4, 3]"), "{msg}");
-        assert!(msg.contains("m.safetensors"), "{msg}");
-        // dtype mismatch
         let img = TensorU8::full(&[3, 4], 7);
         let q = d.path().join("u8.safetensors");
         SafeWriter::new().u8("w", &img).write_atomic(&q).unwrap();
@@ -623,16 +469,8 @@ mod tests {
             msg.contains("U8") && msg.contains("F32") && msg.contains("'w'"),
             "{msg}"
         );
+        assert!(msg.contains("u8.safetensors"), "{msg}");
         assert!(matches!(f.f32("nope"), Err(E::MissingTensor { .. })));
-        // optimizer-state tensors are tolerated by load
-        let z = Tensor::zeros(&[3]);
-        let store = sample_store();
-        let mut w = SafeWriter::new().f32("optim.exp_avg.scale", &z);
-        for (_, prm) in store.iter() {
-            w.add(prm.name.clone(), TensorEntry::F32(&prm.value));
-        }
-        w.write_atomic(&q).unwrap();
-        sample_store().load(&q).unwrap();
     }
 
     #[test]
@@ -761,11 +599,13 @@ mod tests {
     fn io_atomic_write_leaves_no_temp_files() {
         let d = tmp();
         let p = d.path().join("ckpt.safetensors");
-        let s = sample_store();
+        let w = Tensor::from_fn(&[3, 4], |i| i as f32);
         for i in 0..3 {
-            let mut m = BTreeMap::new();
-            m.insert("i".to_string(), i.to_string());
-            s.save(&p, &m).unwrap();
+            SafeWriter::new()
+                .f32("w", &w)
+                .meta("i", i.to_string())
+                .write_atomic(&p)
+                .unwrap();
         }
         let names: Vec<String> = std::fs::read_dir(d.path())
             .unwrap()
@@ -775,7 +615,10 @@ mod tests {
         assert_eq!(SafeFile::open(&p).unwrap().metadata()["i"], "2");
         // a failing write (directory missing) leaves nothing behind either
         let bad = d.path().join("no_such_dir").join("x.safetensors");
-        let e = s.save(&bad, &BTreeMap::new()).unwrap_err();
+        let e = SafeWriter::new()
+            .f32("w", &w)
+            .write_atomic(&bad)
+            .unwrap_err();
         assert!(e.to_string().contains("x.safetensors"), "{e}");
         assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 1);
     }
