@@ -426,6 +426,78 @@ fn with_history_equals_sequence_over_the_last_k_plus_one_steps() {
     }
 }
 
+/// `EpisodeState::with_history(K)` on a model trained with k gives the same actions as a
+/// model *built* with history K on the same weights: each K-model parameter is the k-model's
+/// (its first K+1 rows where the shape depends on k: lag embeddings). STA's normalizer is
+/// 1/√(dk·ds·max(k,1)) of the trained k (docs/sta.md), so for sta the K-model's query
+/// projections carry the factor √(max(K,1)/max(k,1)); every other arch is compared as is.
+/// Both step modes of the shortened state are compared with the K-model in Exact mode.
+#[test]
+fn with_history_equals_a_model_built_with_that_history() {
+    let spec = state_spec();
+    let (k, big_k) = (6usize, 2usize);
+    for arch in Arch::ALL.into_iter().filter(|&a| a != Arch::Nohist) {
+        let cfg = ModelConfig {
+            history: k,
+            ..tiny(arch)
+        };
+        let trained = build_policy(&cfg, &spec, 21).unwrap();
+        let mut built = build_policy(
+            &ModelConfig {
+                history: big_k,
+                ..cfg.clone()
+            },
+            &spec,
+            99,
+        )
+        .unwrap();
+        let fold = if arch == Arch::Sta {
+            ((big_k.max(1) as f32) / (k.max(1) as f32)).sqrt()
+        } else {
+            1.0
+        };
+        let ids: Vec<_> = built
+            .params()
+            .iter()
+            .map(|(id, q)| (id, q.name.clone()))
+            .collect();
+        for (id, name) in ids {
+            let src = trained.params();
+            let from = src.value(src.id(&name).expect("same parameter names"));
+            let want = built.params().value(id).shape().to_vec();
+            let mut v = if from.shape() == want.as_slice() {
+                from.clone()
+            } else {
+                assert_eq!(from.shape()[1..], want[1..], "{arch:?} {name}");
+                from.slice(0, 0..want[0])
+            };
+            if name.contains(".cross.q.") {
+                v = v.map(|x| x * fold);
+            }
+            *built.params_mut().value_mut(id) = v;
+        }
+        let streams: Vec<Stream> = (0..2).map(|e| stream(&spec, 16, 80 + e, &[4])).collect();
+        // The K-model in Exact mode (training semantics: each action from the last K+1
+        // observations); its Cached mode is the whole-episode semantics, which stacked layers
+        // let reach past K, so it is not the reference.
+        for mode in [StepMode::Exact, StepMode::Cached] {
+            let mut short = trained
+                .new_state(2)
+                .with_mode(mode)
+                .with_history(big_k)
+                .unwrap();
+            let mut other = built.new_state(2).with_mode(StepMode::Exact);
+            for t in 0..14 {
+                let flags = [t == 0, t == 0 || t == 7];
+                let obs = obs_of(&streams, &[t; 2], &flags);
+                let a = trained.step(&mut short, &obs).unwrap();
+                let b = built.step(&mut other, &obs).unwrap();
+                assert_close(&a, &b, &format!("{arch:?} {mode:?} k {k} K {big_k} t {t}"));
+            }
+        }
+    }
+}
+
 /// A k = 63 STA model with the lag clamp R = 16 (model config field `lag_clamp`): lag
 /// embeddings of R+1 rows, trains (every parameter gets a gradient), and steps equal to the
 /// sequence forward in both modes past the window.

@@ -480,9 +480,26 @@ pub fn run(args: &AttentionArgs) -> anyhow::Result<()> {
             }
         }
     }
+    // The clamped STA step side by side across k (e.g. `--ks 15,31,63`): flat in k once the
+    // clamp is on (k > 16), as the lag sum is then a sliding sum (docs/sta.md §6).
+    println!("sta-prefix step median across k (k > 16: lag clamp R = 16):");
+    for &b in &batches {
+        let cells: Vec<String> = ks
+            .iter()
+            .filter_map(|&k| find(&rows, "sta-prefix", "step", b, k))
+            .map(|r| {
+                let clamp = r.lag_clamp.map_or("exact".into(), |x| format!("R {x}"));
+                format!("k={} ({clamp}) {:.1} µs", r.k, r.median_us)
+            })
+            .collect();
+        if !cells.is_empty() {
+            println!("  B={b:<3} {}", cells.join(" | "));
+        }
+    }
     if let Some(path) = &args.json {
         let doc = serde_json::json!({ "rows": rows, "floors": floors, "t_cap": t_cap, "unbounded_r": UNBOUNDED_R });
-        std::fs::write(path, serde_json::to_string_pretty(&doc)?)
+        let text = serde_json::to_string_pretty(&doc)?;
+        crosta_core::io::atomic_file::write_atomic(path, text.as_bytes())
             .map_err(|e| anyhow::anyhow!("cannot write --json {}: {e}", path.display()))?;
         println!("wrote {}", path.display());
     }

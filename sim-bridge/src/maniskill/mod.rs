@@ -18,7 +18,7 @@
 //! `rgb.<camera>` `[H, W, 3]` u8 image, with the same state layout (obs_mode
 //! `rgb+state_dict`). Actions are clipped to [-1, 1]; the reward is ManiSkill's `sparse` one.
 //!
-//! Workers (`EnvOptions::workers`, docs/maniskill.md §workers): `VecEnv::make` on a ManiSkill
+//! Workers (`EnvOptions::workers`, docs/maniskill.md §10): `VecEnv::make` on a ManiSkill
 //! task runs its envs in worker processes (`pool`, `worker`: the venv's python running
 //! `python/maniskill_worker.py`, driven over pipes), so N envs simulate on up to N cores; with
 //! `workers = Some(0)` they run in this process as below.
