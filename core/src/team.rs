@@ -8,7 +8,9 @@
 //! calling thread, and its helpers (`num_threads() − 1` of them, so caller + helpers never
 //! exceed the pool size) spin for a short while after each section before they park, as
 //! OpenMP runtimes do. Parts are claimed from an atomic counter, so a descheduled helper's
-//! share is taken over by the others.
+//! share is taken over by the others, and the caller waits only for helpers that joined the
+//! section before it closed: a helper not scheduled by then skips it (on a shared machine
+//! the caller otherwise waited, every section, for a helper the OS had not run yet).
 //!
 //! Only one section runs on the team at a time; a second caller meanwhile (or a caller inside a
 //! rayon worker or inside a section) gets rayon or a serial loop instead, so threads never
@@ -45,7 +47,6 @@ struct Job {
 unsafe impl Send for Job {}
 
 struct Team {
-    helpers: usize,
     /// Held by the caller for the whole section.
     busy: Mutex<()>,
     job: Mutex<Option<Job>>,
@@ -53,8 +54,10 @@ struct Team {
     epoch: AtomicU64,
     /// Next part to claim.
     next: AtomicUsize,
-    /// Helpers that have not finished the current section.
+    /// Helpers that joined the current section and have not finished it.
     running: AtomicUsize,
+    /// The epoch helpers may still join (0: the section is closed).
+    open: AtomicU64,
     panicked: AtomicBool,
     sleeping: AtomicUsize,
     park: Mutex<()>,
@@ -64,12 +67,12 @@ struct Team {
 impl Team {
     fn start(helpers: usize) -> &'static Team {
         let team: &'static Team = Box::leak(Box::new(Team {
-            helpers,
             busy: Mutex::new(()),
             job: Mutex::new(None),
             epoch: AtomicU64::new(0),
             next: AtomicUsize::new(0),
             running: AtomicUsize::new(0),
+            open: AtomicU64::new(0),
             panicked: AtomicBool::new(false),
             sleeping: AtomicUsize::new(0),
             park: Mutex::new(()),
@@ -105,12 +108,18 @@ impl Team {
         let mut seen = 0u64;
         loop {
             seen = self.wait_for_epoch(seen);
-            let job = self
-                .job
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .expect("job set");
-            self.drain(job);
+            // Join, then check the section is still open (SeqCst pairs with `run`'s close:
+            // either the caller sees us in `running` and waits, or we see it closed and leave
+            // the job, which may be gone, alone).
+            self.running.fetch_add(1, Ordering::SeqCst);
+            if self.open.load(Ordering::SeqCst) == seen {
+                let job = self
+                    .job
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .expect("job set");
+                self.drain(job);
+            }
             self.running.fetch_sub(1, Ordering::Release);
         }
     }
@@ -125,7 +134,7 @@ impl Team {
                 return e;
             }
             spins = spins.wrapping_add(1);
-            if spins % 64 != 0 || t0.elapsed() < SPIN {
+            if !spins.is_multiple_of(64) || t0.elapsed() < SPIN {
                 std::hint::spin_loop();
                 continue;
             }
@@ -146,15 +155,17 @@ impl Team {
         let Ok(_busy) = self.busy.try_lock() else {
             return false;
         };
-        // SAFETY (lifetime erasure): this function does not return before `running` is zero,
-        // i.e. before every helper has stopped touching `f`.
+        // SAFETY (lifetime erasure): this function does not return before the section is
+        // closed and `running` is zero, i.e. before every helper that joined has stopped
+        // touching `f` (a helper joining later sees the section closed and skips it).
         let f: *const (dyn Fn(usize) + Sync) = unsafe { std::mem::transmute(f) };
         let job = Job { f, parts };
         *self.job.lock().unwrap_or_else(|e| e.into_inner()) = Some(job);
         self.next.store(0, Ordering::Relaxed);
         self.panicked.store(false, Ordering::Relaxed);
-        self.running.store(self.helpers, Ordering::Relaxed);
-        self.epoch.fetch_add(1, Ordering::SeqCst);
+        let epoch = self.epoch.load(Ordering::Relaxed) + 1;
+        self.open.store(epoch, Ordering::SeqCst);
+        self.epoch.store(epoch, Ordering::SeqCst);
         if self.sleeping.load(Ordering::SeqCst) > 0 {
             let _g = self.park.lock().unwrap_or_else(|e| e.into_inner());
             self.wake.notify_all();
@@ -162,6 +173,8 @@ impl Team {
         IN_SECTION.with(|c| c.set(true));
         self.drain(job);
         IN_SECTION.with(|c| c.set(false));
+        // Every part is claimed: close the section, then wait for the helpers that joined.
+        self.open.store(0, Ordering::SeqCst);
         let mut spins = 0u32;
         while self.running.load(Ordering::Acquire) != 0 {
             spins = spins.wrapping_add(1);
