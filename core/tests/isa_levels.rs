@@ -67,6 +67,8 @@ const SHAPES: &[(usize, usize, usize)] = &[
     (25, 257, 97),
     (150, 70, 31),
     (64, 512, 512),
+    // Many rows at a 4 KiB-multiple row stride: step linears copy the input padded.
+    (30, 1024, 48),
 ];
 
 #[test]
@@ -102,11 +104,13 @@ fn step_linears_match_oracle_at_every_level() {
             let b = rand(&[n], 400 + t as u64);
             let f32_lin = PackedLinear::new(&w, Some(&b));
             let bf16_lin = f32_lin.to_bf16_panels();
-            // The bf16 oracle: the f32 product of the weights the layer holds.
-            let wr = bf16_lin.weight_rows();
+            let int8_lin = f32_lin.to_int8();
+            // The bf16 / int8 oracle: the f32 product of the weights the layer holds.
+            let (wr, wq) = (bf16_lin.weight_rows(), int8_lin.weight_rows());
             for (lin, wv, name) in [
                 (&f32_lin, w.data().to_vec(), "f32"),
                 (&bf16_lin, wr, "bf16"),
+                (&int8_lin, wq, "int8"),
             ] {
                 // Every epilogue form: y (+)= act(x Wᵀ + b), strided output.
                 for (act, accumulate) in [

@@ -226,6 +226,20 @@ unsafe fn mk<const R: usize, W: WeightLoad, const PF: bool>(
             c1[i] = _mm256_mul_ps(c1[i], s1);
         }
     }
+    if ncols >= 16 {
+        // Whole tile: plain loads and stores (masked stores are microcoded on AMD cores).
+        for i in 0..R {
+            let cp = c.add(i * ldc);
+            let (mut v0, mut v1) = (c0[i], c1[i]);
+            if acc {
+                v0 = _mm256_add_ps(v0, _mm256_loadu_ps(cp));
+                v1 = _mm256_add_ps(v1, _mm256_loadu_ps(cp.add(8)));
+            }
+            _mm256_storeu_ps(cp, v0);
+            _mm256_storeu_ps(cp.add(8), v1);
+        }
+        return;
+    }
     let (s0, s1) = (mask8(ncols), mask8(ncols.saturating_sub(8)));
     for i in 0..R {
         let cp = c.add(i * ldc);

@@ -23,6 +23,41 @@ pub fn avx2_fma_gflops(threads: usize, secs: f64) -> Option<f64> {
     None
 }
 
+/// GFLOP of AVX2 FMAs per second of CPU time the calling thread got (about `secs` seconds
+/// of the loop [`avx2_fma_gflops`] runs, on this thread): one core's peak as a rate that
+/// does not count the time other processes held the core. `None` without AVX2 + FMA or where
+/// the thread's CPU time cannot be read (Linux `/proc/thread-self/schedstat`).
+pub fn avx2_fma_gflops_per_cpu_second(secs: f64) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    if super::detected() >= super::Isa::Avx2 {
+        let c0 = thread_cpu_ns()?;
+        let t0 = Instant::now();
+        let gflops = unsafe { fma_loop(secs) };
+        let wall = t0.elapsed().as_secs_f64();
+        let cpu = (thread_cpu_ns()? - c0) as f64 / 1e9;
+        return (cpu > 0.0).then(|| gflops * wall / cpu);
+    }
+    let _ = secs;
+    None
+}
+
+/// Nanoseconds this process's live threads have run on a CPU (Linux; `None` elsewhere).
+pub fn process_cpu_ns() -> Option<u64> {
+    let mut total = 0u64;
+    for t in std::fs::read_dir("/proc/self/task").ok()? {
+        let p = t.ok()?.path().join("schedstat");
+        let s = std::fs::read_to_string(p).ok()?;
+        total += s.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(total)
+}
+
+/// Nanoseconds the calling thread has run on a CPU (Linux).
+pub fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
+}
+
 /// One thread's FMA GFLOP/s over about `secs` seconds.
 ///
 /// # Safety

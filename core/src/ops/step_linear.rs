@@ -16,6 +16,7 @@ use crate::ops::amx::{self, bf16_round, AmxWeights};
 use crate::ops::packed::{panel_gemm, PackedMatrix, NR};
 use crate::threads::{in_worker, num_threads};
 use crate::Tensor;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Depth of one cache block (a 32-column panel slice is then 32 KiB).
 const KC: usize = 256;
@@ -31,6 +32,10 @@ const PAR_MIN_WEIGHTS: usize = 1 << 18;
 /// Rows from which a bf16 / int8 panel slice is widened to f32 once per cache block (then the
 /// f32 kernel) rather than in registers by every 6-row block.
 const WIDEN_MIN_ROWS: usize = 24;
+/// Rows from which the input is copied at a padded stride ([`padded_stride`]) first.
+const PAD_MIN_ROWS: usize = 24;
+/// Whether many-row inputs get the padded copy (crate-private switch for A/B timings).
+static PAD_INPUT: AtomicBool = AtomicBool::new(true);
 /// Flops above which a product is split over threads (≈ 80 µs of single-core work).
 const PAR_MIN_FLOPS: usize = 1 << 23;
 
@@ -296,17 +301,36 @@ impl PackedLinear {
         }
         let units = n.div_ceil(NR);
         let chunks = self.chunks(rows, units);
-        let xp = SendPtr(x.as_ptr());
         let yp = SendPtr(y.as_mut_ptr());
-        let run = |c: usize| {
-            let (lo, hi) = (units * c / chunks, units * (c + 1) / chunks);
-            if lo < hi {
-                // SAFETY: chunks write disjoint column ranges [lo·NR, hi·NR) of y; the
-                // extents were checked above.
-                unsafe { self.columns(xp, rows, yp, ldy, lo, hi, act, accumulate) };
-            }
+        let run = |x: &[f32], lda: usize| {
+            let xp = SendPtr(x.as_ptr());
+            crate::team::par_parts(chunks, |c| {
+                let (lo, hi) = (units * c / chunks, units * (c + 1) / chunks);
+                if lo < hi {
+                    // SAFETY: chunks write disjoint column ranges [lo·NR, hi·NR) of y; the
+                    // extents were checked above, `x` holds `rows` rows at stride `lda`.
+                    unsafe { self.columns(xp, lda, rows, yp, ldy, lo, hi, act, accumulate) };
+                }
+            });
         };
-        crate::team::par_parts(chunks, run);
+        // Many rows at a width whose row stride is a multiple of 4 KiB (2048, the FFN's wide
+        // input): every row of a row block then falls into the same L1 sets (and a few L2
+        // sets), so the block the kernel re-reads keeps missing. Copy the input once at a
+        // padded stride (one pass over x, against `out` FMAs per element).
+        let aliasing = k > 0 && (k * 4) % 4096 == 0;
+        if rows < PAD_MIN_ROWS || !aliasing || !PAD_INPUT.load(Ordering::Relaxed) {
+            run(x, k);
+            return;
+        }
+        XPAD.with(|buf| {
+            let mut buf = buf.borrow_mut();
+            let lda = padded_stride(k);
+            buf.resize(rows * lda, 0.0);
+            for (dst, src) in buf.chunks_exact_mut(lda).zip(x.chunks_exact(k)) {
+                dst[..k].copy_from_slice(src);
+            }
+            run(&buf, lda);
+        });
     }
 
     /// How many parts a product of `rows` rows over `units` column units splits into: one
@@ -356,6 +380,8 @@ impl PackedLinear {
                 if lo >= hi {
                     return;
                 }
+                // The whole SendPtr, not its raw-pointer field, is captured below.
+                #[allow(clippy::redundant_locals)]
                 let yp = yp;
                 let epilogue = |i0: usize, j0: usize, blk: &[f32]| {
                     let j1 = (j0 + 32).min(n);
@@ -388,12 +414,13 @@ impl PackedLinear {
     /// Panels `lo..hi` (output columns `lo·NR .. min(hi·NR, out)`) of the product.
     ///
     /// # Safety
-    /// `x` covers `rows × in`, `y` covers `rows` rows at stride `ldy`; no other thread
-    /// touches these columns.
+    /// `x` covers `rows` rows of `in` at stride `lda`, `y` covers `rows` rows at stride
+    /// `ldy`; no other thread touches these columns.
     #[allow(clippy::too_many_arguments)]
     unsafe fn columns(
         &self,
         x: SendPtr<*const f32>,
+        lda: usize,
         rows: usize,
         y: SendPtr<*mut f32>,
         ldy: usize,
@@ -410,7 +437,7 @@ impl PackedLinear {
             let g1 = (g0 + GROUP).min(hi);
             for i0 in (0..rows).step_by(MC) {
                 let mc = MC.min(rows - i0);
-                self.block(x, i0, mc, y, ldy, g0, g1, act, accumulate, isa);
+                self.block(x, lda, i0, mc, y, ldy, g0, g1, act, accumulate, isa);
             }
         }
     }
@@ -423,6 +450,7 @@ impl PackedLinear {
     unsafe fn block(
         &self,
         x: SendPtr<*const f32>,
+        lda: usize,
         i0: usize,
         mc: usize,
         y: SendPtr<*mut f32>,
@@ -446,7 +474,7 @@ impl PackedLinear {
                 old.extend_from_slice(std::slice::from_raw_parts(y.0.add(i * ldy + j0), w));
             }
         }
-        if k == 0 && !(accumulate && !fused_acc) {
+        if k == 0 && (fused_acc || !accumulate) {
             for i in i0..i0 + mc {
                 std::slice::from_raw_parts_mut(y.0.add(i * ldy + j0), w).fill(0.0);
             }
@@ -457,7 +485,7 @@ impl PackedLinear {
             for pnl in g0..g1 {
                 let c0 = pnl * NR;
                 let (xa, ya, off) = (
-                    x.0.add(i0 * k + k0),
+                    x.0.add(i0 * lda + k0),
                     y.0.add(i0 * ldy + c0),
                     pnl * k * NR + k0 * NR,
                 );
@@ -465,7 +493,7 @@ impl PackedLinear {
                     Panels::F32(p) => panel_gemm(
                         isa,
                         xa,
-                        k,
+                        lda,
                         mc,
                         kc,
                         p.panels().as_ptr().add(off),
@@ -495,7 +523,7 @@ impl PackedLinear {
                             panel_gemm(
                                 isa,
                                 xa,
-                                k,
+                                lda,
                                 mc,
                                 kc,
                                 buf.as_ptr(),
@@ -511,7 +539,7 @@ impl PackedLinear {
                     Panels::Int8 { q, scales } => int8_panel_gemm(
                         isa,
                         xa,
-                        k,
+                        lda,
                         mc,
                         kc,
                         q.as_ptr().add(off),
@@ -524,7 +552,7 @@ impl PackedLinear {
                     Panels::Bf16(w) => bf16_panel_gemm(
                         isa,
                         xa,
-                        k,
+                        lda,
                         mc,
                         kc,
                         w.as_ptr().add(off),
@@ -625,7 +653,15 @@ fn epilogue_row(row: &mut [f32], bias: &[f32], old: &[f32], act: Epilogue) {
 }
 }
 
+/// Row stride of the padded input copy: `k` rounded up to 16 floats plus 16 (a line), so
+/// consecutive rows start in different cache sets.
+fn padded_stride(k: usize) -> usize {
+    k.next_multiple_of(16) + 16
+}
+
 thread_local! {
+    /// The calling thread's padded copy of a many-row input.
+    static XPAD: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     /// One reduced-precision panel slice (`KC × NR`) widened to f32.
     static WIDE: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
@@ -1192,6 +1228,71 @@ mod timing {
                 gf(ti),
                 gf(tg)
             );
+        }
+    }
+}
+
+#[cfg(test)]
+mod cpu_rates {
+    use super::*;
+    use crate::cpu::peak::{avx2_fma_gflops_per_cpu_second, process_cpu_ns};
+    use crate::rng::{normal_tensor, Rng};
+
+    /// GFLOP per CPU-second of the step linears on the paper step's B = 64 and B = 1 shapes,
+    /// f32 / bf16 / int8 interleaved, against one core's FMA peak per CPU-second (no
+    /// assertions; meaningful on a shared machine, where wall time is not):
+    /// `cargo test --release -p crosta-core step_linear_cpu_rates -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn step_linear_cpu_rates() {
+        let peak = avx2_fma_gflops_per_cpu_second(0.3).unwrap_or(f64::NAN);
+        eprintln!(
+            "core peak {peak:.1} GFLOP per CPU-second [{}]",
+            crate::cpu::isa_name()
+        );
+        let mut rng = Rng::new(3);
+        for &(rows, k, n, reps) in &[
+            (512, 512, 1536, 4),
+            (1024, 512, 1536, 2),
+            (512, 512, 2048, 3),
+            (512, 2048, 512, 3),
+            (8, 512, 2048, 400),
+            (16, 512, 1536, 400),
+        ] {
+            let x = normal_tensor(&mut rng, &[rows, k], 0.0, 1.0);
+            let w = normal_tensor(&mut rng, &[n, k], 0.0, 0.1);
+            let f = PackedLinear::new(&w, None);
+            let lins = [f.to_bf16_panels(), f.to_int8(), f];
+            let mut y = vec![0.0f32; rows * n];
+            // [pad off, pad on] × [bf16, int8, f32], interleaved round by round.
+            let mut cpu = [[0u64; 3]; 2];
+            for _round in 0..5 {
+                for (pi, pad) in [false, true].into_iter().enumerate() {
+                    PAD_INPUT.store(pad, std::sync::atomic::Ordering::Relaxed);
+                    for (li, l) in lins.iter().enumerate() {
+                        let c0 = process_cpu_ns().unwrap_or(0);
+                        for _ in 0..reps {
+                            l.forward_into(x.data(), rows, &mut y, n, Epilogue::None, false);
+                        }
+                        cpu[pi][li] += process_cpu_ns().unwrap_or(0) - c0;
+                    }
+                }
+            }
+            PAD_INPUT.store(true, std::sync::atomic::Ordering::Relaxed);
+            let flops = 2.0 * (rows * k * n * reps * 5) as f64;
+            let rate = |ns: u64| flops / ns as f64;
+            for (pi, what) in ["unpadded", "padded"].into_iter().enumerate() {
+                let c = cpu[pi];
+                eprintln!(
+                    "{rows}x{k}x{n} {what}: GFLOP per CPU-s f32 {:.1} ({:.0}%)  bf16 {:.1} ({:.0}%)  int8 {:.1} ({:.0}%)",
+                    rate(c[2]),
+                    100.0 * rate(c[2]) / peak,
+                    rate(c[0]),
+                    100.0 * rate(c[0]) / peak,
+                    rate(c[1]),
+                    100.0 * rate(c[1]) / peak,
+                );
+            }
         }
     }
 }
