@@ -151,13 +151,7 @@ fn quantiles_ms(
 
 /// Nanoseconds this process's threads have run on a CPU (Linux; None elsewhere).
 fn process_cpu_ns() -> Option<u64> {
-    let mut total = 0u64;
-    for t in std::fs::read_dir("/proc/self/task").ok()? {
-        let p = t.ok()?.path().join("schedstat");
-        let s = std::fs::read_to_string(p).ok()?;
-        total += s.split_whitespace().next()?.parse::<u64>().ok()?;
-    }
-    Some(total)
+    crosta_core::cpu::peak::process_cpu_ns()
 }
 
 /// crosta step latency of `policy` in `mode` at batch `b` (warm: k+1 steps first); with

@@ -2,6 +2,7 @@
 //! One file per command; errors print one line and exit non-zero.
 
 mod bench_attention;
+mod bench_gemm;
 mod bench_matmul;
 mod bench_policy;
 mod bench_rollout;
@@ -70,6 +71,8 @@ enum Cmd {
 enum BenchCmd {
     /// f32 GEMM on the policy's shapes: crosta (plain, [out,in] weights, packed) vs PyTorch.
     Matmul(bench_matmul::Args),
+    /// The GEMMs of one policy step alone (f32, bf16, int8): GFLOP/s and fraction of FMA peak.
+    Gemm(bench_gemm::Args),
     /// STA and cross-attention kernels: step and train modes across history lengths.
     Attention(bench_attention::AttentionArgs),
     /// Env steps/s with a random and fresh STA policies, policy vs sim time.
@@ -87,6 +90,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.cmd {
         Cmd::Bench { what } => match what {
             BenchCmd::Matmul(args) => bench_matmul::run(args),
+            BenchCmd::Gemm(a) => bench_gemm::run(a),
             BenchCmd::Attention(a) => bench_attention::run(&a),
             BenchCmd::Rollout(a) => bench_rollout::run(a),
             BenchCmd::Policy(a) => bench_policy::run(a),
