@@ -483,7 +483,7 @@ impl Tensor {
             0 => (1, 1),
             r => {
                 let c = self.shape()[r - 1];
-                (if c == 0 { 0 } else { self.numel() / c }, c)
+                (self.numel().checked_div(c).unwrap_or(0), c)
             }
         }
     }

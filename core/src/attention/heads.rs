@@ -8,7 +8,7 @@ use crate::Tensor;
 pub fn to_heads(x: &Tensor, heads: usize) -> Tensor {
     let s = x.shape();
     assert!(
-        s.len() == 4 && heads > 0 && s[3] % heads == 0,
+        s.len() == 4 && heads > 0 && s[3].is_multiple_of(heads),
         "to_heads: expected [B,T,X,H·dh] with H = {heads} dividing the last axis, got {s:?}"
     );
     let (b, t, n, d) = (s[0], s[1], s[2], s[3]);

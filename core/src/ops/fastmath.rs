@@ -20,7 +20,7 @@ pub fn exp_f32(x: f32) -> f32 {
     y = y * r + 8.333_452e-3;
     y = y * r + 4.166_579_6e-2;
     y = y * r + 1.666_666_5e-1;
-    y = y * r + 5.000_000_1e-1;
+    y = y * r + 5e-1;
     let y = y * z + r + 1.0;
     // 2^n through the exponent bits (n ∈ [−126, 127] after the clamp; NaN stays NaN via y).
     let ni = shifted.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
