@@ -8,7 +8,7 @@
 //! (d → d, accumulated), `f0` (d → ffn, GELU), `f2` (ffn → d, accumulated); then the head's
 //! `h0` (d → d, GELU). Every layer has its own weights, so a step streams all of them as the
 //! real step does. The formats are interleaved round by round (A/B on a shared machine);
-//! medians, the spread (min–max) and the CPU time per step (all threads) are printed, and two
+//! medians, the spread (min–max) and the mean CPU time per step (all threads) are printed, and two
 //! fractions of peak: wall GFLOP/s over the `threads`-thread FMA peak, and GFLOP per
 //! CPU-second over one core's peak per CPU-second (the one that stays meaningful when other
 //! processes share the cores).
@@ -233,7 +233,10 @@ pub fn run(args: Args) -> Result<()> {
         );
         for (fi, f) in formats.iter().enumerate() {
             let (med, lo, hi) = stats(&mut walls[fi]);
-            let cpu = (!cpus[fi].is_empty()).then(|| stats(&mut cpus[fi]).0);
+            // Mean CPU time per step: schedstat advances at scheduler events, so a single
+            // short call may read 0; the mean over the rounds does not lose that time.
+            let total: f64 = cpus[fi].iter().sum();
+            let cpu = (total > 0.0).then(|| total / cpus[fi].len() as f64);
             let gf = flops / med / 1e6;
             // GFLOP per CPU-second against one core's peak per CPU-second.
             let of_cpu = cpu.zip(core_peak).map(|(c, p)| 100.0 * flops / c / 1e6 / p);
