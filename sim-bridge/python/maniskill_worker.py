@@ -21,6 +21,7 @@ import json
 import os
 import struct
 import sys
+import time
 import traceback
 
 TRACEBACK_LINES = 8
@@ -39,6 +40,19 @@ def _load(src_dir, file_name, module_name):
 def _tail(exc):
     lines = [l for l in "".join(traceback.format_exception(exc)).splitlines() if l.strip()]
     return "\n".join(lines[-TRACEBACK_LINES:])
+
+
+def _hang_hook(path):
+    """Tests: True (once) when `path` (CROSTA_WORKER_TEST_HANG_FILE) names this process's pid;
+    the file is removed, so a restarted worker does not hang again."""
+    try:
+        with open(path) as f:
+            if f.read().strip() != str(os.getpid()):
+                return False
+        os.remove(path)
+        return True
+    except OSError:
+        return False
 
 
 def _read_exact(f, n):
@@ -99,6 +113,7 @@ class Worker:
             proprio_layout=b.proprio_layout,
             extero_layout=b.extero_layout,
             cameras=b.cameras,
+            startup_cpu_s=time.process_time(),  # imports and env creation (parent's profile)
         ), b""
 
     def _rebuild(self, i):
@@ -146,6 +161,7 @@ class Worker:
         a_dim = self.envs[0].action_dim
         actions = np.frombuffer(blob, dtype=np.float32).reshape(len(envs), a_dim)
         results, states, images = [], [], []
+        reset_s = 0.0
         for k, i in enumerate(envs):
             b = self.envs[i]
             error = None
@@ -164,11 +180,13 @@ class Worker:
             images.append(img)
             reset = next_seeds is not None and (term or trunc)
             if reset:
+                t0 = time.perf_counter()
                 st, im = b.reset(int(next_seeds[k]))
+                reset_s += time.perf_counter() - t0
                 states.append(st)
                 images.append(im)
             results.append([rew, term, trunc, succ, elapsed, holding, reset, error])
-        return {"results": results}, self._pack(states, images)
+        return {"results": results, "reset_s": reset_s}, self._pack(states, images)
 
     def expert_make(self, h):
         if self.expert_mod is None:
@@ -207,12 +225,16 @@ def main():
 
     torch.set_num_threads(1)  # one core per worker: the pool is the parallelism
     worker = Worker(src_dir)
+    hang_file = os.environ.get("CROSTA_WORKER_TEST_HANG_FILE")
     while True:
         header, blob = read_msg(proto_in)
         if header is None:
             return
+        started, started_cpu = time.perf_counter(), time.process_time()
         cmd = header.get("cmd")
         try:
+            if hang_file and cmd == "step" and _hang_hook(hang_file):
+                time.sleep(1e6)  # tests: a worker that neither answers nor dies
             if cmd == "step":
                 out, data = worker.step(header, blob)
             elif cmd in ("make", "reset", "expert_make", "expert_act", "rebuild"):
@@ -226,6 +248,9 @@ def main():
                 raise ValueError("unknown worker command %r" % (cmd,))
         except Exception as e:
             out, data = {"error": _tail(e)}, b""
+        # For the parent's profile (CROSTA_WORKER_PROFILE): wall and CPU time of this command.
+        out["busy_s"] = time.perf_counter() - started
+        out["cpu_s"] = time.process_time() - started_cpu
         write_msg(proto_out, out, data)
 
 

@@ -7,6 +7,11 @@
 //! env, the traceback's last lines travel with the episode); a worker that dies or fails a
 //! whole command is restarted and every env it held reports its episode as failed with how the
 //! worker ended and its last stderr lines. Only a worker that cannot be restarted is an error.
+//! A worker that does not answer within its deadline (`worker::request_timeout`) is killed
+//! and handled like one that died.
+//!
+//! `CROSTA_WORKER_PROFILE=1` prints where the pool's time went when it is dropped (start,
+//! resets, per step: the slowest worker's Python time vs the rest, idle workers).
 
 use super::env::{count_survived, image_bytes, maniskill_seed, split_obs, zero_obs};
 use super::venv::venv_from_env;
@@ -17,6 +22,7 @@ use crate::error::{Result, SimError};
 use crate::registry::EnvOptions;
 use crosta_core::EnvSpec;
 use serde_json::json;
+use std::time::{Duration, Instant};
 
 /// A pool for ManiSkill task `id` (`maniskill:<env id>`) unless `opts.workers` is `Some(0)`
 /// (in-process) or `id` is not a ManiSkill task.
@@ -56,11 +62,85 @@ pub struct WorkerPool {
     spec: EnvSpec,
     /// Why the last reset failed, returned by the next step.
     pending: Option<String>,
+    /// Request deadline override for every worker (restarted ones included).
+    timeout: Option<Duration>,
+    /// Time accounting (`CROSTA_WORKER_PROFILE`).
+    profile: Option<Profile>,
+}
+
+/// Where a pool's time went (printed when the pool is dropped).
+#[derive(Debug, Default)]
+struct Profile {
+    start_s: f64,
+    resets: usize,
+    reset_s: f64,
+    steps: usize,
+    step_s: f64,
+    /// Per step, the busiest worker's Python time (its step plus its in-step resets), wall
+    /// and CPU.
+    slowest_busy_s: f64,
+    slowest_cpu_s: f64,
+    /// Per worker: CPU seconds to start; Python wall and CPU time in steps, of it in-step
+    /// resets, active env steps, steps idle.
+    startup_cpu_s: Vec<f64>,
+    busy_s: Vec<f64>,
+    cpu_s: Vec<f64>,
+    in_step_reset_s: Vec<f64>,
+    env_steps: Vec<usize>,
+    idle_steps: Vec<usize>,
+}
+
+impl Profile {
+    fn report(&self, n: usize) -> String {
+        let w = self.busy_s.len();
+        let ms = |s: f64| 1e3 * s / self.steps.max(1) as f64;
+        let list = |v: &[f64]| {
+            v.iter()
+                .map(|x| format!("{x:.2}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        format!(
+            "worker pool profile ({n} envs, {w} workers): start {:.2} s (CPU s per worker [{}]); \
+             reset_all {}× {:.2} s; step_all {}× {:.2} ms mean, of which the slowest worker's \
+             Python {:.2} ms (CPU {:.2} ms), the rest (pipes, parsing, waiting for the OS) \
+             {:.2} ms; per worker: Python s in steps [{}] (CPU [{}]), of it in-step resets [{}], \
+             active env steps {:?}, idle steps {:?}",
+            self.start_s,
+            list(&self.startup_cpu_s),
+            self.resets,
+            self.reset_s,
+            self.steps,
+            ms(self.step_s),
+            ms(self.slowest_busy_s),
+            ms(self.slowest_cpu_s),
+            ms(self.step_s - self.slowest_busy_s),
+            list(&self.busy_s),
+            list(&self.cpu_s),
+            list(&self.in_step_reset_s),
+            self.env_steps,
+            self.idle_steps,
+        )
+    }
+}
+
+impl Drop for WorkerPool {
+    fn drop(&mut self) {
+        if let Some(p) = &self.profile {
+            eprintln!("{}", p.report(self.len()));
+        }
+    }
+}
+
+/// A time a worker reports with its reply (`busy_s`, `cpu_s`, `reset_s`; 0 when absent).
+fn busy_s(h: &serde_json::Value, key: &str) -> f64 {
+    h.get(key).and_then(|v| v.as_f64()).unwrap_or(0.0)
 }
 
 impl WorkerPool {
     /// `n` envs in `w` workers (started in parallel).
     pub fn new(cfg: WorkerConfig, n: usize, w: usize) -> Result<Self> {
+        let t0 = Instant::now();
         if n == 0 || w == 0 {
             return Err(SimError::InvalidOption(
                 "a worker pool needs at least one env and one worker".into(),
@@ -82,13 +162,36 @@ impl WorkerPool {
             worker.finish_make(&cfg)?;
         }
         let spec = workers[0].spec().clone();
+        let profile = std::env::var_os("CROSTA_WORKER_PROFILE")
+            .is_some_and(|v| v != "0")
+            .then(|| Profile {
+                start_s: t0.elapsed().as_secs_f64(),
+                startup_cpu_s: workers.iter().map(|w| w.startup_cpu_s()).collect(),
+                busy_s: vec![0.0; w],
+                cpu_s: vec![0.0; w],
+                in_step_reset_s: vec![0.0; w],
+                env_steps: vec![0; w],
+                idle_steps: vec![0; w],
+                ..Profile::default()
+            });
         Ok(WorkerPool {
             cfg,
             workers,
             blocks,
             spec,
             pending: None,
+            timeout: None,
+            profile,
         })
+    }
+
+    /// Overrides every worker's request deadline (`worker::request_timeout`), restarted
+    /// workers included.
+    pub fn set_request_timeout(&mut self, timeout: Duration) {
+        self.timeout = Some(timeout);
+        for w in &mut self.workers {
+            w.set_timeout(timeout);
+        }
     }
 
     /// Process ids of the workers (tests kill one).
@@ -107,6 +210,9 @@ impl WorkerPool {
         self.workers[k] = Worker::start(&self.cfg, self.blocks[k].1).map_err(|e| {
             SimError::External(format!("restarting a ManiSkill worker after: {why}: {e}"))
         })?;
+        if let Some(t) = self.timeout {
+            self.workers[k].set_timeout(t);
+        }
         Ok(())
     }
 
@@ -133,27 +239,40 @@ impl WorkerPool {
             .collect()
     }
 
-    /// Resets worker `k`'s envs with `seeds` (one per env of its block).
-    fn reset_worker(
-        &mut self,
-        k: usize,
-        seeds: &[u64],
-    ) -> std::result::Result<Vec<Observation>, CallError> {
+    /// Sends worker `k` the reset of its envs with `seeds` (one per env of its block).
+    fn send_reset(&mut self, k: usize, seeds: &[u64]) -> std::result::Result<(), CallError> {
         let envs: Vec<usize> = (0..seeds.len()).collect();
         let seeds: Vec<u64> = seeds.iter().map(|&s| maniskill_seed(s)).collect();
-        let (_, blob) =
-            self.workers[k].call(&json!({"cmd": "reset", "envs": envs, "seeds": seeds}), &[])?;
-        self.observations(&blob, seeds.len())
+        self.workers[k].send(&json!({"cmd": "reset", "envs": envs, "seeds": seeds}), &[])
+    }
+
+    /// Reads worker `k`'s reset reply: its envs' first observations.
+    fn finish_reset(&mut self, k: usize) -> std::result::Result<Vec<Observation>, CallError> {
+        let (_, blob) = self.workers[k].recv()?;
+        self.observations(&blob, self.blocks[k].1)
             .map_err(|e| CallError::Died(e.to_string()))
     }
 
     /// Resets worker `k`, restarting it once if that fails.
     fn reset_or_restart(&mut self, k: usize, seeds: &[u64]) -> Result<Vec<Observation>> {
-        match self.reset_worker(k, seeds) {
+        let sent = self.send_reset(k, seeds);
+        self.finish_reset_or_restart(k, seeds, sent)
+    }
+
+    /// Reads the reset reply of worker `k` (whose send gave `sent`); if that fails, restarts the
+    /// worker and resets it once more.
+    fn finish_reset_or_restart(
+        &mut self,
+        k: usize,
+        seeds: &[u64],
+        sent: std::result::Result<(), CallError>,
+    ) -> Result<Vec<Observation>> {
+        match sent.and_then(|_| self.finish_reset(k)) {
             Ok(obs) => Ok(obs),
             Err(e) => {
                 self.restart(k, e.message())?;
-                self.reset_worker(k, seeds)
+                self.send_reset(k, seeds)
+                    .and_then(|_| self.finish_reset(k))
                     .map_err(|e| SimError::External(format!("ManiSkill reset: {e}")))
             }
         }
@@ -182,17 +301,29 @@ impl BatchEnv for WorkerPool {
     }
 
     fn reset_all(&mut self, seeds: &[u64]) -> Vec<Observation> {
+        let t0 = Instant::now();
         self.pending = None;
         let mut out = Vec::with_capacity(seeds.len());
-        for k in 0..self.workers.len() {
+        // Send to every worker first, then read: the workers reset in parallel.
+        let sent: Vec<_> = (0..self.workers.len())
+            .map(|k| {
+                let (first, count) = self.blocks[k];
+                self.send_reset(k, &seeds[first..first + count])
+            })
+            .collect();
+        for (k, sent) in sent.into_iter().enumerate() {
             let (first, count) = self.blocks[k];
-            match self.reset_or_restart(k, &seeds[first..first + count]) {
+            match self.finish_reset_or_restart(k, &seeds[first..first + count], sent) {
                 Ok(obs) => out.extend(obs),
                 Err(e) => {
                     self.pending = Some(e.to_string());
                     out.extend((0..count).map(|_| zero_obs(&self.spec)));
                 }
             }
+        }
+        if let Some(p) = &mut self.profile {
+            p.resets += 1;
+            p.reset_s += t0.elapsed().as_secs_f64();
         }
         out
     }
@@ -206,6 +337,7 @@ impl BatchEnv for WorkerPool {
         if let Some(e) = self.pending.take() {
             return Err(SimError::External(format!("reset failed earlier: {e}")));
         }
+        let t0 = Instant::now();
         let a = self.spec.action_dim;
         if let Some(index) = actions.iter().position(|v| !v.is_finite()) {
             return Err(SimError::NonFiniteAction { index: index % a });
@@ -233,13 +365,29 @@ impl BatchEnv for WorkerPool {
             sent.push(Some(self.workers[k].send(&header, &blob).map(|_| envs)));
         }
         let mut out: Vec<Option<Stepped>> = (0..active.len()).map(|_| None).collect();
+        let (mut slowest, mut slowest_cpu) = (0.0f64, 0.0f64);
         for (k, s) in sent.into_iter().enumerate() {
-            let Some(s) = s else { continue };
+            let Some(s) = s else {
+                if let Some(p) = &mut self.profile {
+                    p.idle_steps[k] += 1;
+                }
+                continue;
+            };
             let first = self.blocks[k].0;
             let reply = s.and_then(|envs| {
                 let r = self.workers[k].recv()?;
                 Ok((envs, r))
             });
+            if let (Some(p), Ok((envs, (h, _)))) = (&mut self.profile, &reply) {
+                let busy = busy_s(h, "busy_s");
+                let cpu = busy_s(h, "cpu_s");
+                slowest = slowest.max(busy);
+                slowest_cpu = slowest_cpu.max(cpu);
+                p.busy_s[k] += busy;
+                p.cpu_s[k] += cpu;
+                p.in_step_reset_s[k] += busy_s(h, "reset_s");
+                p.env_steps[k] += envs.len();
+            }
             let parsed = reply.and_then(|(envs, (h, blob))| {
                 self.parse_step(&h, &blob, envs.len())
                     .map(|st| (envs, st))
@@ -272,6 +420,12 @@ impl BatchEnv for WorkerPool {
                     }
                 }
             }
+        }
+        if let Some(p) = &mut self.profile {
+            p.steps += 1;
+            p.step_s += t0.elapsed().as_secs_f64();
+            p.slowest_busy_s += slowest;
+            p.slowest_cpu_s += slowest_cpu;
         }
         Ok(out)
     }

@@ -5,7 +5,10 @@
 //! ever forked into running Python.
 //!
 //! A worker's stderr is forwarded to ours and its last lines kept, so a worker that dies (killed,
-//! segfault, Python abort) is reported with how it ended and what it printed last.
+//! segfault, Python abort) is reported with how it ended and what it printed last. Replies are
+//! read by a thread of their own and waited for with a deadline ([`Worker::timeout`], default
+//! [`DEFAULT_TIMEOUT_S`], env var `CROSTA_WORKER_TIMEOUT_S`): a worker that neither answers nor
+//! dies (Python stuck) is killed and reported like a dead one, so crosta never hangs on it.
 
 use super::env::{build_spec, Layout};
 use super::python::{BRIDGE_SRC, EXPERT_SRC, TASK_EXPERTS};
@@ -16,14 +19,45 @@ use serde_json::{json, Value};
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 /// Source of the worker's main loop.
 const WORKER_SRC: &str = include_str!("../../python/maniskill_worker.py");
 
 /// Lines of a dead worker's stderr kept for its report.
 const STDERR_LINES: usize = 8;
+
+/// Seconds a worker may take to answer one request before it is killed (generous: creating a
+/// ManiSkill env with cameras under the CPU renderer takes tens of seconds on a loaded machine).
+pub const DEFAULT_TIMEOUT_S: f64 = 120.0;
+
+/// Env var overriding [`DEFAULT_TIMEOUT_S`].
+pub const TIMEOUT_ENV: &str = "CROSTA_WORKER_TIMEOUT_S";
+
+/// The per-request deadline: `CROSTA_WORKER_TIMEOUT_S` when set, else [`DEFAULT_TIMEOUT_S`].
+pub fn request_timeout() -> Result<Duration> {
+    parse_timeout(std::env::var(TIMEOUT_ENV).ok().as_deref())
+}
+
+/// The deadline given by the text of `CROSTA_WORKER_TIMEOUT_S` (positive seconds; None: the
+/// default).
+pub fn parse_timeout(text: Option<&str>) -> Result<Duration> {
+    let Some(text) = text else {
+        return Ok(Duration::from_secs_f64(DEFAULT_TIMEOUT_S));
+    };
+    match text.trim().parse::<f64>() {
+        Ok(s) if s > 0.0 && s < 1e9 => Ok(Duration::from_secs_f64(s)),
+        _ => Err(SimError::InvalidOption(format!(
+            "{TIMEOUT_ENV}: expected a positive number of seconds, got '{text}'"
+        ))),
+    }
+}
+
+/// One message read by the reply thread (header bytes, blob); `None` when the pipe ended.
+type Frame = Option<(Vec<u8>, Vec<u8>)>;
 
 /// What every worker of a pool is made with.
 #[derive(Clone, Debug)]
@@ -42,11 +76,16 @@ pub struct WorkerConfig {
 pub struct Worker {
     child: Child,
     to: ChildStdin,
-    from: BufReader<ChildStdout>,
+    /// Messages from the reply thread (it reads the worker's stdout).
+    replies: Receiver<Frame>,
+    /// How long one request may take before the worker is killed.
+    timeout: Duration,
     stderr_tail: Arc<Mutex<VecDeque<String>>>,
     stderr_thread: Option<std::thread::JoinHandle<()>>,
     /// Its envs' spec (what `make` reported).
     spec: Option<EnvSpec>,
+    /// CPU seconds the process had used when its envs existed (imports, env creation).
+    startup_cpu_s: f64,
 }
 
 /// A reply: header and blob.
@@ -80,6 +119,7 @@ impl std::fmt::Display for CallError {
 impl Worker {
     /// Starts a worker process (without waiting for it); `make` it next.
     pub fn spawn(cfg: &WorkerConfig) -> Result<Worker> {
+        let timeout = request_timeout()?;
         let dir = source_dir()?;
         let python = cfg.venv.root.join("bin/python");
         let vulkan = cfg
@@ -117,6 +157,9 @@ impl Worker {
             })?;
         let to = child.stdin.take().expect("piped stdin");
         let from = BufReader::new(child.stdout.take().expect("piped stdout"));
+        let (tx, replies) = mpsc::channel();
+        // Ends when the worker's stdout closes (the worker exited or was killed).
+        std::thread::spawn(move || read_frames(from, tx));
         let err = child.stderr.take().expect("piped stderr");
         let stderr_tail = Arc::new(Mutex::new(VecDeque::new()));
         let tail = Arc::clone(&stderr_tail);
@@ -135,10 +178,12 @@ impl Worker {
         Ok(Worker {
             child,
             to,
-            from,
+            replies,
+            timeout,
             stderr_tail,
             stderr_thread: Some(stderr_thread),
             spec: None,
+            startup_cpu_s: 0.0,
         })
     }
 
@@ -179,6 +224,7 @@ impl Worker {
             Ok((hz, steps, a, p, e, c))
         };
         let (hz, steps, a, p, e, c) = parse().map_err(|e| ctx(format!("bad reply: {e}")))?;
+        self.startup_cpu_s = h["startup_cpu_s"].as_f64().unwrap_or(0.0);
         self.spec = Some(build_spec(
             &cfg.env_id,
             cfg.image_size,
@@ -188,6 +234,11 @@ impl Worker {
             c,
         )?);
         Ok(())
+    }
+
+    /// CPU seconds the worker used to start (Python imports and its envs' creation).
+    pub fn startup_cpu_s(&self) -> f64 {
+        self.startup_cpu_s
     }
 
     /// Its envs' spec (after `finish_make`).
@@ -204,6 +255,11 @@ impl Worker {
         Ok(w)
     }
 
+    /// Overrides the request deadline (from the next request on).
+    pub fn set_timeout(&mut self, timeout: Duration) {
+        self.timeout = timeout;
+    }
+
     /// The worker's process id.
     pub fn pid(&self) -> u32 {
         self.child.id()
@@ -218,22 +274,17 @@ impl Worker {
         msg.extend_from_slice(h.as_bytes());
         msg.extend_from_slice(blob);
         let sent = self.to.write_all(&msg).and_then(|_| self.to.flush());
-        sent.map_err(|_| self.died())
+        sent.map_err(|_| self.died(None))
     }
 
-    /// Reads one reply; a header with `error` is [`CallError::Raised`].
+    /// Reads one reply; a header with `error` is [`CallError::Raised`]. A worker that has not
+    /// answered within its deadline is killed and reported as [`CallError::Died`].
     pub fn recv(&mut self) -> std::result::Result<Reply, CallError> {
-        let mut head = [0u8; 8];
-        if self.from.read_exact(&mut head).is_err() {
-            return Err(self.died());
-        }
-        let hlen = u32::from_le_bytes(head[..4].try_into().expect("4 bytes")) as usize;
-        let blen = u32::from_le_bytes(head[4..].try_into().expect("4 bytes")) as usize;
-        let mut h = vec![0u8; hlen];
-        let mut blob = vec![0u8; blen];
-        if self.from.read_exact(&mut h).is_err() || self.from.read_exact(&mut blob).is_err() {
-            return Err(self.died());
-        }
+        let (h, blob) = match self.replies.recv_timeout(self.timeout) {
+            Ok(Some(frame)) => frame,
+            Ok(None) | Err(RecvTimeoutError::Disconnected) => return Err(self.died(None)),
+            Err(RecvTimeoutError::Timeout) => return Err(self.died(Some(self.timeout))),
+        };
         let header: Value = serde_json::from_slice(&h)
             .map_err(|e| CallError::Died(format!("ManiSkill worker sent a bad header: {e}")))?;
         if let Some(e) = header.get("error").and_then(|e| e.as_str()) {
@@ -248,31 +299,57 @@ impl Worker {
         self.recv()
     }
 
-    /// The worker is gone: waits for it and reports how it ended with its last stderr lines.
-    fn died(&mut self) -> CallError {
+    /// The worker is gone, or hung past `timed_out` and is killed now: waits for it and reports
+    /// how it ended with its last stderr lines.
+    fn died(&mut self, timed_out: Option<Duration>) -> CallError {
         let _ = self.child.kill();
         let status = self.child.wait();
         if let Some(t) = self.stderr_thread.take() {
             let _ = t.join();
         }
-        let how = match status {
-            Ok(s) => {
+        let how = match (timed_out, status) {
+            (Some(t), _) => format!(
+                "did not answer within {} s ({TIMEOUT_ENV}) and was killed",
+                t.as_secs_f64()
+            ),
+            (None, Ok(s)) => {
                 use std::os::unix::process::ExitStatusExt;
                 match (s.code(), s.signal()) {
-                    (_, Some(sig)) => format!("killed by signal {sig}"),
-                    (Some(c), _) => format!("exited with status {c}"),
-                    _ => "ended".to_string(),
+                    (_, Some(sig)) => format!("died: killed by signal {sig}"),
+                    (Some(c), _) => format!("died: exited with status {c}"),
+                    _ => "died".to_string(),
                 }
             }
-            Err(e) => format!("could not be waited for ({e})"),
+            (None, Err(e)) => format!("died and could not be waited for ({e})"),
         };
         let tail = self.stderr_tail.lock().unwrap_or_else(|p| p.into_inner());
-        let mut msg = format!("ManiSkill worker (pid {}) died: {how}", self.child.id());
+        let mut msg = format!("ManiSkill worker (pid {}) {how}", self.child.id());
         if !tail.is_empty() {
             msg.push_str("; its last stderr lines:\n");
             msg.push_str(&tail.iter().cloned().collect::<Vec<_>>().join("\n"));
         }
         CallError::Died(msg)
+    }
+}
+
+/// The reply thread: reads length-prefixed messages from the worker's stdout into `tx` until
+/// the pipe ends (then sends `None`) or the worker is dropped.
+fn read_frames(mut from: impl Read, tx: mpsc::Sender<Frame>) {
+    loop {
+        let mut head = [0u8; 8];
+        let frame = from.read_exact(&mut head).ok().and_then(|_| {
+            let hlen = u32::from_le_bytes(head[..4].try_into().expect("4 bytes")) as usize;
+            let blen = u32::from_le_bytes(head[4..].try_into().expect("4 bytes")) as usize;
+            let mut h = vec![0u8; hlen];
+            let mut blob = vec![0u8; blen];
+            from.read_exact(&mut h).ok()?;
+            from.read_exact(&mut blob).ok()?;
+            Some((h, blob))
+        });
+        let ended = frame.is_none();
+        if tx.send(frame).is_err() || ended {
+            return;
+        }
     }
 }
 

@@ -105,6 +105,84 @@ fn maniskill_killed_worker_fails_its_episodes_and_the_run_continues() {
 }
 
 #[test]
+fn maniskill_hung_worker_is_killed_at_its_deadline_and_the_run_continues() {
+    if !venv_or_skip("maniskill_hung_worker_is_killed_at_its_deadline_and_the_run_continues") {
+        return;
+    }
+    // The test hook of maniskill_worker.py: a worker whose pid is in this file sleeps (neither
+    // answers nor dies) at its next step. Other tests' workers never find their pid in it.
+    let tmp = tempfile::tempdir().unwrap();
+    let hang = tmp.path().join("hang-pid");
+    std::env::set_var("CROSTA_WORKER_TEST_HANG_FILE", &hang);
+    let mut pool = make_worker_pool("maniskill:StackCube-v1", &opts(2, 8), 2)
+        .unwrap()
+        .expect("a ManiSkill task gets a pool");
+    pool.set_request_timeout(std::time::Duration::from_secs(4));
+    let pids = pool.worker_pids();
+    let mut v = VecEnv::from_batch(Box::new(pool), 7);
+    let a = vec![0.0; 2 * v.spec().action_dim];
+    for _ in 0..3 {
+        assert!(v.step(&a).unwrap().finished.is_empty());
+    }
+    std::fs::write(&hang, pids[1].to_string()).unwrap();
+    let t0 = std::time::Instant::now();
+    let r = v.step(&a).unwrap();
+    let waited = t0.elapsed();
+    assert!(!hang.exists(), "the hung worker claimed the hook file");
+    assert_eq!(r.finished.len(), 1, "{:?}", r.finished);
+    let failed = &r.finished[0];
+    assert_eq!((failed.env, failed.seed, failed.success), (1, 8, false));
+    let msg = failed.error.as_deref().expect("the failure says why");
+    assert!(
+        msg.contains(&format!("(pid {})", pids[1]))
+            && msg.contains("did not answer within 4 s (CROSTA_WORKER_TIMEOUT_S) and was killed"),
+        "{msg}"
+    );
+    assert!(waited.as_secs_f64() >= 4.0, "it waited for the deadline");
+    assert!(r.obs.episode_start[1] && !r.obs.episode_start[0]);
+    // The hung process is gone, and the run goes on: env 0 ends its 8-step episode normally,
+    // env 1 runs its next seed on the restarted worker (which has the same deadline).
+    let alive = std::process::Command::new("kill")
+        .args(["-0", &pids[1].to_string()])
+        .stderr(std::process::Stdio::null())
+        .status()
+        .unwrap();
+    assert!(!alive.success(), "the hung worker was killed");
+    let mut ended = vec![];
+    for _ in 0..8 {
+        ended.extend(v.step(&a).unwrap().finished);
+    }
+    let env0 = ended.iter().find(|e| e.env == 0).expect("env 0 finished");
+    assert_eq!((env0.seed, env0.len, env0.error.clone()), (7, 8, None));
+    let env1 = ended
+        .iter()
+        .find(|e| e.env == 1)
+        .expect("env 1 finished again");
+    assert_eq!((env1.seed, env1.len, env1.error.clone()), (10, 8, None));
+}
+
+#[test]
+fn worker_timeout_is_positive_seconds_or_a_clear_error() {
+    use super::worker::{parse_timeout, DEFAULT_TIMEOUT_S};
+    use std::time::Duration;
+    assert_eq!(
+        parse_timeout(None).unwrap(),
+        Duration::from_secs_f64(DEFAULT_TIMEOUT_S)
+    );
+    assert_eq!(
+        parse_timeout(Some(" 2.5")).unwrap(),
+        Duration::from_millis(2500)
+    );
+    for bad in ["0", "-3", "soon", "inf", ""] {
+        let e = parse_timeout(Some(bad)).unwrap_err().to_string();
+        assert!(
+            e.contains("CROSTA_WORKER_TIMEOUT_S") && e.contains("positive number of seconds"),
+            "{bad}: {e}"
+        );
+    }
+}
+
+#[test]
 fn maniskill_collection_is_the_same_for_any_worker_count() {
     if !venv_or_skip("maniskill_collection_is_the_same_for_any_worker_count") {
         return;
