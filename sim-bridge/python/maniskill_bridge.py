@@ -215,6 +215,155 @@ class Bridge:
         self.env.close()
 
 
+# --- Batched simulation (crosta --sim-backend gpu) ------------------------------------------
+
+
+def cuda_available():
+    """Whether torch sees a CUDA device (ManiSkill's physx_cuda needs one)."""
+    import torch
+
+    return bool(torch.cuda.is_available())
+
+
+def _rows(v, n):
+    """A batched value as a float32 numpy array [n, size] (on the CPU)."""
+    import numpy as np
+
+    if hasattr(v, "detach"):
+        v = v.detach().cpu().numpy()
+    a = np.asarray(v, dtype=np.float32)
+    return a.reshape(n, -1)
+
+
+def _per_env(v, n, dtype):
+    """A per-env info value ([n] tensor, or a scalar for every env) as a numpy array [n]."""
+    import numpy as np
+
+    if hasattr(v, "detach"):
+        v = v.detach().cpu().numpy()
+    a = np.asarray(v).reshape(-1)
+    if a.size == 1 and n > 1:
+        a = np.repeat(a, n)
+    return a.astype(dtype)
+
+
+class BatchBridge:
+    """`num_envs` envs of one task in ONE ManiSkill env (sim_backend "physx_cuda" on a GPU;
+    "physx_cpu" with num_envs=1 runs the same code on CPU for tests), state_dict observations
+    in `Bridge`'s layout, batched torch tensors, no per-env loop in the step.
+
+    Seeds (ManiSkill's BaseEnv.reset): a reset with `seed=[s]` and `options={"env_idx": [i]}`
+    seeds torch with s before initializing just env i, so env i's episode depends on its seed
+    only (not on the other envs or their order); a reset of all envs at once with a list of
+    seeds would seed torch with the first seed only. So an env whose episode ends is reset
+    alone, with its own seed (one reset call per ended episode, not per step).
+    """
+
+    def __init__(self, env_id, control_mode, max_episode_steps, num_envs, sim_backend):
+        import gymnasium as gym
+        import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+        if sim_backend == "physx_cuda" and not cuda_available():
+            raise RuntimeError("--sim-backend gpu needs a CUDA device; torch.cuda.is_available() is False")
+        kwargs = dict(
+            obs_mode="state_dict",
+            control_mode=control_mode,
+            sim_backend=sim_backend,
+            reward_mode="sparse",
+            num_envs=int(num_envs),
+        )
+        # State observations only: no renderer on the GPU; "cpu" as `Bridge` on the CPU.
+        kwargs["render_backend"] = "cpu" if sim_backend == "physx_cpu" else "none"
+        if max_episode_steps:
+            kwargs["max_episode_steps"] = int(max_episode_steps)
+        self.env_id = env_id
+        self.num_envs = int(num_envs)
+        self.env = gym.make(env_id, **kwargs)
+        u = self.env.unwrapped
+        self.device = u.device
+        self.control_hz = float(u.control_freq)
+        self.max_episode_steps = Bridge._find_max_steps(self, env_id)
+        space = u.single_action_space
+        if hasattr(space, "spaces") and hasattr(space.spaces, "keys"):
+            raise ValueError("%s has a Dict action space; batched simulation supports Box actions only" % env_id)
+        self.action_dim = int(space.shape[-1])
+        self.action_bounds = (float(space.low.min()), float(space.high.max()))
+        obs, _ = self.env.reset(seed=0)
+        proprio, extero = Bridge._parts(obs)
+        n = self.num_envs
+        self.proprio_layout = [(p, int(_rows(v, n).shape[1])) for p, v in proprio]
+        self.extero_layout = [(p, int(_rows(v, n).shape[1])) for p, v in extero]
+        self.cameras = []
+
+    def _flatten(self, obs):
+        """[n, proprio... extero...] float32, rows per env."""
+        import numpy as np
+
+        proprio, extero = Bridge._parts(obs)
+        n = self.num_envs
+        parts = [_rows(v, n) for _, v in proprio + extero]
+        return np.ascontiguousarray(np.concatenate(parts, axis=1))
+
+    def _reset_one(self, i, seed):
+        import torch
+
+        idx = torch.tensor([int(i)], device=self.device)
+        obs, _ = self.env.reset(seed=[int(seed)], options={"env_idx": idx})
+        return obs
+
+    def reset(self, seeds):
+        """Resets env i with seeds[i] (each alone, see the class doc); [n, S] float32."""
+        obs = None
+        for i, s in enumerate(seeds):
+            obs = self._reset_one(i, s)
+        return self._flatten(obs)
+
+    def step(self, action_bytes, next_seeds):
+        """Steps every env with float32 bytes [n, A]; resets each env whose episode ended with
+        next_seeds[i]. Returns (obs [n, S] after the step, reset rows [k, S] (the first
+        observation of each new episode, in env order), reward, terminated, truncated, success,
+        elapsed, holding ([n] arrays))."""
+        import numpy as np
+        import torch
+
+        n = self.num_envs
+        a = np.frombuffer(action_bytes, dtype=np.float32).reshape(n, self.action_dim)
+        a = np.clip(a, self.action_bounds[0], self.action_bounds[1])
+        action = torch.from_numpy(a.copy()).to(self.device)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        flat = self._flatten(obs)
+        holding = np.zeros(n, dtype=bool)
+        for k, v in info.items():
+            if "grasped" in k:
+                holding |= _per_env(v, n, bool)
+        success = _per_env(info["success"], n, bool) if "success" in info else np.zeros(n, dtype=bool)
+        elapsed = _per_env(info.get("elapsed_steps", 0), n, np.int64)
+        terminated = _per_env(terminated, n, bool)
+        truncated = _per_env(truncated, n, bool)
+        ended = [i for i in range(n) if terminated[i] or truncated[i]]
+        rows = []
+        last = None
+        for i in ended:
+            last = self._reset_one(i, next_seeds[i])
+        if last is not None:
+            after = self._flatten(last)
+            rows = [after[i] for i in ended]
+        reset_rows = np.ascontiguousarray(np.stack(rows)) if rows else np.zeros((0, flat.shape[1]), np.float32)
+        return (
+            flat,
+            reset_rows,
+            _per_env(reward, n, np.float32),
+            terminated,
+            truncated,
+            success,
+            elapsed,
+            holding,
+        )
+
+    def close(self):
+        self.env.close()
+
+
 # --- ManiSkill trajectory files (HDF5 + JSON sidecar) -------------------------------------
 
 

@@ -1,15 +1,17 @@
 //! Expert demonstrations straight into a `crosta_models` dataset directory: episode i is
 //! collected from env seed `seed + i`, converted to an `EpisodeRecord` and appended in order.
 //!
-//! Collection runs on `threads` worker threads (each with its own env and expert); results are
-//! reordered so the dataset is identical for any thread count. Resumable: with `resume` set,
+//! One collector for every simulator (`registry::Simulator::expert_envs` makes its expert
+//! envs): collection runs on `threads` worker threads, each driving its own expert env (on
+//! ManiSkill, an env in a worker process; `threads = 0` there: one env in this process);
+//! results are reordered so the dataset is identical for any thread count. Resumable: with `resume` set,
 //! an interrupted run in `out_dir` continues at `DatasetWriter::next_episode` (only episodes of
 //! complete shards survive an interruption), after checking the collection settings match.
 
-use crate::collect::{collect_episode, Episode};
+use crate::collect::{collect_with_retry, Episode, ExpertEnv};
 use crate::perturb::PerturbConfig;
 use crate::policy_runner::{BridgeError, BridgeResult};
-use crate::registry::{make_env, make_expert, task_kind, EnvOptions};
+use crate::registry::simulator_of;
 use crate::tasks::TaskKind;
 use crosta_core::{Tensor, TensorU8};
 use crosta_models::data::{
@@ -17,7 +19,7 @@ use crosta_models::data::{
 };
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::sync::mpsc;
+use std::sync::{mpsc, Mutex};
 
 /// Collection settings.
 #[derive(Clone, Debug, PartialEq)]
@@ -126,37 +128,59 @@ fn invalid(msg: String) -> BridgeError {
 
 /// Collects `opts.episodes` expert episodes of `env_id` into the dataset `out_dir`, calling
 /// `progress(done, total)` after every appended episode; returns the finished dataset's stats.
+/// One collector for every simulator: the registry says how its expert envs are made.
 pub fn collect_to_dataset(
     env_id: &str,
     opts: &CollectOptions,
     out_dir: &Path,
     progress: &mut dyn FnMut(usize, usize),
 ) -> BridgeResult<DatasetStats> {
-    #[cfg(feature = "maniskill")]
-    if let Some(ms) = env_id.strip_prefix(crate::maniskill::TASK_PREFIX) {
-        return crate::maniskill::collect::collect_to_dataset(ms, opts, out_dir, progress);
-    }
-    let kind = task_kind(env_id)?;
+    let sim = simulator_of(env_id);
     opts.perturb.validate()?;
-    let env_opts = EnvOptions {
-        camera: opts.camera,
-        image_size: opts.image_size,
-        max_episode_steps: opts.max_episode_steps,
-        workers: None,
-    };
-    let spec = make_env(env_id, &env_opts)?.spec().clone();
-    let expert = expert_id(kind);
+    let (stored, expert) = sim.collect_settings(env_id, opts)?;
+    // One expert env tells the spec the writer checks; the others start once episodes remain.
+    let first = sim.expert_envs(env_id, &stored, 1)?;
+    collect_with(env_id, &stored, expert, first, out_dir, progress, &|n| {
+        Ok(sim.expert_envs(env_id, &stored, n)?.into_iter().collect())
+    })
+}
+
+/// The collection loop of [`collect_to_dataset`] from already-made expert envs (`envs`, at
+/// least one; tests inject failures into them), `more(n)` making `n` further ones: episode i
+/// from seed `seed + i` on whichever env is free, a failed episode redone once on a rebuilt
+/// env where that can help, records appended in index order.
+pub(crate) fn collect_with<'a>(
+    env_id: &str,
+    opts: &CollectOptions,
+    expert: &str,
+    mut envs: Vec<Box<dyn ExpertEnv + 'a>>,
+    out_dir: &Path,
+    progress: &mut dyn FnMut(usize, usize),
+    more: &dyn Fn(usize) -> crate::error::Result<Vec<Box<dyn ExpertEnv + 'a>>>,
+) -> BridgeResult<DatasetStats> {
+    let spec = envs
+        .first()
+        .ok_or_else(|| invalid("a collection needs at least one env".into()))?
+        .spec()
+        .clone();
     let mut writer = open_writer(env_id, expert, &spec, opts, out_dir)?;
     let start = writer.next_episode();
     progress(start.min(opts.episodes), opts.episodes);
     let workers = opts
         .threads
         .clamp(1, opts.episodes.saturating_sub(start).max(1));
-    let make = |_worker: usize| -> BridgeResult<EpisodeCollector<'_>> {
-        let (mut env, mut exp) = (make_env(env_id, &env_opts)?, make_expert(env_id)?);
+    if start < opts.episodes && workers > envs.len() {
+        envs.extend(more(workers - envs.len())?);
+    }
+    let started: Mutex<Vec<Option<Box<dyn ExpertEnv + 'a>>>> =
+        Mutex::new(envs.into_iter().map(Some).collect());
+    let make = |w: usize| -> BridgeResult<EpisodeCollector<'_>> {
+        let mut env = started.lock().unwrap_or_else(|p| p.into_inner())[w]
+            .take()
+            .expect("one env per collector");
         Ok(Box::new(move |i: usize| {
             let seed = opts.seed.wrapping_add(i as u64);
-            let ep = collect_episode(env.as_mut(), exp.as_mut(), &opts.perturb, seed)?;
+            let ep = collect_with_retry(env.as_mut(), &opts.perturb, i, seed)?;
             Ok(episode_to_record(&ep, expert))
         }))
     };

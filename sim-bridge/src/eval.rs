@@ -10,7 +10,7 @@
 use crate::env::FailureKind;
 use crate::masking::MaskSchedule;
 use crate::policy_runner::{BridgeError, BridgeResult, PolicyRunner};
-use crate::registry::EnvOptions;
+use crate::registry::{EnvOptions, SimBackend};
 use crate::vec_env::VecEnv;
 use crosta_models::{Policy, StepMode};
 use serde::{Deserialize, Serialize};
@@ -31,7 +31,8 @@ pub fn eval_base_seed(s: u64) -> u64 {
 /// limit the policy's demonstrations were collected with (`trained`, 0 = unknown): ManiSkill's
 /// registered limits leave no room to recover; else None (the task's own limit).
 pub fn episode_step_limit(env_id: &str, trained: usize, flag: Option<usize>) -> Option<usize> {
-    flag.or_else(|| (env_id.starts_with("maniskill:") && trained > 0).then_some(trained))
+    let by_collection = crate::registry::backend_of(env_id).eval_uses_collection_step_limit;
+    flag.or_else(|| (by_collection && trained > 0).then_some(trained))
 }
 
 /// How to evaluate.
@@ -59,6 +60,8 @@ pub struct EvalOptions {
     /// ManiSkill tasks: worker processes for the envs (`Some(0)`: in this process; None: one
     /// per core up to `num_envs`); see `EnvOptions::workers`.
     pub workers: Option<usize>,
+    /// Where the physics runs (`gpu`: ManiSkill's batched GPU simulation, one process).
+    pub sim_backend: SimBackend,
 }
 
 impl Default for EvalOptions {
@@ -74,6 +77,7 @@ impl Default for EvalOptions {
             bf16_weights: false,
             int8_weights: false,
             workers: None,
+            sim_backend: SimBackend::Cpu,
         }
     }
 }
@@ -175,7 +179,7 @@ pub fn env_options_for(policy: &dyn Policy, max_steps: Option<usize>) -> EnvOpti
         camera: cam.is_some(),
         image_size: cam.map_or(EnvOptions::default().image_size, |c| c.height),
         max_episode_steps: max_steps,
-        workers: None,
+        ..EnvOptions::default()
     }
 }
 
@@ -196,6 +200,7 @@ pub fn evaluate(policy: &dyn Policy, env_id: &str, opts: &EvalOptions) -> Bridge
     let n = opts.num_envs.min(opts.episodes);
     let env_opts = EnvOptions {
         workers: opts.workers,
+        sim_backend: opts.sim_backend,
         ..env_options_for(policy, opts.max_steps)
     };
     let history = opts.history.unwrap_or(policy.config().history);
@@ -330,6 +335,7 @@ mod tests {
             bf16_weights: true,
             int8_weights: false,
             workers: None,
+            sim_backend: SimBackend::Cpu,
         };
         let r = evaluate(p.as_ref(), "planar-peg", &opts).unwrap();
         assert_eq!(r.episodes, 6);

@@ -1,5 +1,7 @@
-//! `crosta-sim`: the `Env` trait, a vectorized runner, and the embedded pure-Rust planar task
-//! suite (arm, contact, renderer, tasks, experts, perturbations, demonstration collection).
+//! `crosta-sim`: the `Env` trait, the one rollout layer every simulator plugs into (the
+//! registry of simulators, `BatchEnv` / `VecEnv`, the collector, the evaluator), and the
+//! embedded pure-Rust planar task suite (arm, contact, renderer, tasks, experts,
+//! perturbations, demonstration collection).
 
 #![warn(missing_docs)]
 
@@ -29,14 +31,19 @@ pub mod vec_env;
 
 pub use batch_env::{BatchEnv, LocalEnvs, Stepped};
 pub use bench::bench_rollout;
-pub use collect::{collect_episode, Episode};
+pub use collect::{collect_episode, collect_episode_on, Episode, ExpertEnv};
 pub use env::{Env, FailureKind, Frames, Observation, StepInfo, StepResult, WorldView};
 pub use error::{Result, SimError};
 pub use expert::{Expert, PegExpert, RecallExpert};
 pub use geom::{Pose2, Vec2};
-pub use perturb::{PerturbConfig, PerturbTarget, PerturbTrigger, PerturbWindow, Perturber};
+pub use perturb::{
+    ExpertFlags, PerturbConfig, PerturbTarget, PerturbTrigger, PerturbWindow, Perturber,
+};
 pub use planar::PlanarEnv;
-pub use registry::{list_tasks, make_env, make_expert, make_planar, EnvOptions, TaskInfo};
+pub use registry::{
+    backend_of, list_tasks, make_env, make_expert, make_planar, simulator_of, Backend, BackendInfo,
+    EnvOptions, SimBackend, Simulator, TaskInfo,
+};
 pub use tasks::TaskKind;
 pub use vec_env::{BatchObs, BatchPolicy, BatchStep, EpisodeStats, EvalStats, VecEnv};
 

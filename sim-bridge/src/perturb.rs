@@ -1,7 +1,10 @@
 //! The paper's perturbation scheme: with probability p per episode, at a random time, for n
 //! consecutive steps the expert's view of object/goal poses is offset; afterwards it sees the truth.
+//! One sampler for every backend: the windows are planned here from the episode seed; the
+//! triggers read [`ExpertFlags`] (from the privileged view on embedded tasks, reported by the
+//! Python expert on ManiSkill, which then offsets its own view by the window).
 
-use crate::env::WorldView;
+use crate::env::{FailureKind, WorldView};
 use crate::error::{Result, SimError};
 use crate::kinematics::tool_pose;
 use crate::rng::SplitMix64;
@@ -145,7 +148,60 @@ const NEAR_OBJECT: f32 = 0.2;
 /// Distance (m) from the held object to a goal that fires `NearGoal`.
 const NEAR_GOAL: f32 = 0.2;
 
-/// Plans an episode's windows from a seed and applies them to expert views.
+/// What the perturber's triggers (and `Auto` targets) see at a step, and what an expert
+/// reports with its action: read from the privileged view on the embedded tasks, reported by
+/// the Python expert on ManiSkill.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ExpertFlags {
+    /// The gripper holds the object.
+    pub holding: bool,
+    /// The tcp is near the object (and not holding it).
+    pub near_object: bool,
+    /// The held object is near its goal.
+    pub near_goal: bool,
+    /// A failure the expert detected this step.
+    pub failure: Option<FailureKind>,
+}
+
+impl ExpertFlags {
+    /// The trigger state of an embedded task's privileged view: gripper within
+    /// `NEAR_OBJECT` of the object (not held), held object within `NEAR_GOAL` of a goal.
+    pub fn of_view(view: &WorldView) -> Self {
+        let near_object =
+            !view.holding && (tool_pose(&view.q).pos() - view.object.pos()).norm() < NEAR_OBJECT;
+        let near_goal = view.holding
+            && view
+                .goals
+                .iter()
+                .any(|g| (g.pos() - view.object.pos()).norm() < NEAR_GOAL);
+        ExpertFlags {
+            holding: view.holding,
+            near_object,
+            near_goal,
+            failure: None,
+        }
+    }
+}
+
+/// Offsets the poses `w` targets in `view` (object, goals or both; `Auto` must be resolved).
+pub fn offset_view(view: &mut WorldView, w: &PerturbWindow) {
+    let (obj, goal) = match w.target {
+        PerturbTarget::Object => (true, false),
+        PerturbTarget::Goal => (false, true),
+        _ => (true, true),
+    };
+    if obj {
+        view.object = view.object.offset(w.dx, w.dy, w.dtheta);
+    }
+    if goal {
+        for g in view.goals.iter_mut() {
+            *g = g.offset(w.dx, w.dy, w.dtheta);
+        }
+    }
+}
+
+/// Plans an episode's windows from a seed (the one perturbation sampler of every backend);
+/// [`Perturber::window_at`] opens them as triggers fire.
 #[derive(Clone, Debug)]
 pub struct Perturber {
     windows: Vec<PerturbWindow>,
@@ -204,28 +260,20 @@ impl Perturber {
         }
     }
 
-    /// Fix start steps whose trigger fired by `view`.
-    fn resolve(&mut self, view: &WorldView) {
-        let Some(first) = self.windows.first_mut() else {
-            return;
-        };
-        if first.start == usize::MAX {
-            let fired = match self.trigger {
-                PerturbTrigger::NearObject => {
-                    !view.holding
-                        && (tool_pose(&view.q).pos() - view.object.pos()).norm() < NEAR_OBJECT
+    /// The window open at step `t`, if any: fixes the start steps of windows whose trigger
+    /// fired by `flags` (the trigger state at this step) and resolves an `Auto` target by
+    /// `flags.holding` when its window opens. Every backend plans through this.
+    pub fn window_at(&mut self, t: usize, flags: &ExpertFlags) -> Option<PerturbWindow> {
+        if let Some(first) = self.windows.first_mut() {
+            if first.start == usize::MAX {
+                let fired = match self.trigger {
+                    PerturbTrigger::NearObject => flags.near_object,
+                    PerturbTrigger::NearGoal => flags.near_goal,
+                    _ => false,
+                };
+                if fired {
+                    first.start = t + self.delay;
                 }
-                PerturbTrigger::NearGoal => {
-                    view.holding
-                        && view
-                            .goals
-                            .iter()
-                            .any(|g| (g.pos() - view.object.pos()).norm() < NEAR_GOAL)
-                }
-                _ => false,
-            };
-            if fired {
-                first.start = view.t + self.delay;
             }
         }
         for i in 1..self.windows.len() {
@@ -234,36 +282,28 @@ impl Perturber {
                 self.windows[i].start = prev.start + prev.len + self.gaps[i - 1];
             }
         }
-    }
-
-    /// Offset `view` in place if its step lies in a window; returns whether it did.
-    pub fn apply(&mut self, view: &mut WorldView) -> bool {
-        self.resolve(view);
-        let t = view.t;
-        let Some(w) = self.windows.iter_mut().find(|w| w.contains(t)) else {
-            return false;
-        };
+        let w = self.windows.iter_mut().find(|w| w.contains(t))?;
         if w.target == PerturbTarget::Auto {
-            w.target = if view.holding {
+            w.target = if flags.holding {
                 PerturbTarget::Goal
             } else {
                 PerturbTarget::Object
             };
         }
-        let (obj, goal) = match w.target {
-            PerturbTarget::Object => (true, false),
-            PerturbTarget::Goal => (false, true),
-            _ => (true, true),
-        };
-        if obj {
-            view.object = view.object.offset(w.dx, w.dy, w.dtheta);
-        }
-        if goal {
-            for g in view.goals.iter_mut() {
-                *g = g.offset(w.dx, w.dy, w.dtheta);
+        Some(*w)
+    }
+
+    /// Offset `view` in place if its step lies in a window; returns whether it did (the
+    /// embedded tasks' use of [`Perturber::window_at`], triggers read from the view).
+    pub fn apply(&mut self, view: &mut WorldView) -> bool {
+        let flags = ExpertFlags::of_view(view);
+        match self.window_at(view.t, &flags) {
+            Some(w) => {
+                offset_view(view, &w);
+                true
             }
+            None => false,
         }
-        true
     }
 
     /// The planned windows (start `usize::MAX` while not yet triggered; `Auto` targets resolved

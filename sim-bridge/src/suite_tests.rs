@@ -282,7 +282,7 @@ fn vec_env_batches_and_auto_resets() {
         camera: true,
         image_size: 32,
         max_episode_steps: Some(20),
-        workers: None,
+        ..Default::default()
     };
     let mut v = VecEnv::make("planar-peg", &opts, 3, 100).unwrap();
     let obs = v.reset();

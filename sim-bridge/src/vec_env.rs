@@ -1,11 +1,12 @@
 //! `VecEnv`: many environments stepped together with one batched policy call per step;
 //! each auto-resets on done with the next seed of its own sequence (`base + k·B + i`). The
-//! stepping itself is a [`BatchEnv`] backend (in-process envs, or ManiSkill worker processes).
+//! stepping itself is a [`BatchEnv`] backend chosen by the task's registered simulator
+//! (in-process envs, ManiSkill worker processes, ManiSkill GPU simulation).
 
 use crate::batch_env::{BatchEnv, LocalEnvs};
 use crate::env::{Env, FailureKind, Frames, Observation, WorldView};
 use crate::error::{Result, SimError};
-use crate::registry::{make_env, EnvOptions};
+use crate::registry::{make_batch, EnvOptions};
 use crosta_core::EnvSpec;
 
 /// Observations of the whole batch, row-major `[B, dim]`.
@@ -135,17 +136,11 @@ impl VecEnv {
         v
     }
 
-    /// `n` environments of task `id`: on a ManiSkill task with `opts.workers` ≠ `Some(0)`, in
-    /// worker processes (see `maniskill::worker_count`); else in-process.
+    /// `n` environments of task `id` on the batch backend its simulator registers
+    /// (`registry::make_batch`: e.g. ManiSkill worker processes unless `opts.workers` is
+    /// `Some(0)`, ManiSkill's GPU simulation with `opts.sim_backend` gpu; else in-process).
     pub fn make(id: &str, opts: &EnvOptions, n: usize, base_seed: u64) -> Result<Self> {
-        #[cfg(feature = "maniskill")]
-        if let Some(pool) = crate::maniskill::make_worker_pool(id, opts, n)? {
-            return Ok(Self::from_batch(Box::new(pool), base_seed));
-        }
-        let envs = (0..n)
-            .map(|_| make_env(id, opts))
-            .collect::<Result<Vec<_>>>()?;
-        Self::new(envs, base_seed)
+        Ok(Self::from_batch(make_batch(id, opts, n)?, base_seed))
     }
 
     /// Seed sequences start at `base_seed` from the next `reset` (or `evaluate`) on.

@@ -1,7 +1,10 @@
 //! `crosta bench rollout`: environment steps per second of a `VecEnv` driven by a random
 //! policy and by freshly initialised STA policies (small / paper presets), policy vs sim time,
 //! for one or several batch sizes (`--num-envs 1,8`, one batched policy call per step; ManiSkill
-//! tasks run B envs in B worker processes unless `--workers` says otherwise, 0 = in-process). Works for embedded and ManiSkill tasks (`--env maniskill:StackCube-v1`).
+//! tasks run B envs in B worker processes unless `--workers` says otherwise, 0 = in-process;
+//! `--sim-backend gpu`: all B in one batched ManiSkill GPU env). Works for embedded and
+//! ManiSkill tasks (`--env maniskill:StackCube-v1`); defaults follow the task's registered
+//! backend (`registry::backend_of`).
 //! Reports wall time and process CPU time (all threads) of policy vs env steps; the CPU ratio
 //! does not move when other processes share the cores.
 
@@ -10,6 +13,7 @@ use crosta_models::{build_policy, Arch, ModelConfig, StepMode};
 use crosta_sim::eval::parse_step_mode;
 use crosta_sim::masking::MaskSchedule;
 use crosta_sim::policy_runner::PolicyRunner;
+use crosta_sim::registry::{backend_of, SimBackend};
 use crosta_sim::rng::SplitMix64;
 use crosta_sim::{EnvOptions, VecEnv};
 use serde::Serialize;
@@ -42,6 +46,10 @@ pub struct Args {
     /// 0 = step the envs one after another in this process.
     #[arg(long, value_name = "W")]
     workers: Option<usize>,
+    /// Where ManiSkill physics runs: cpu (worker processes / in-process) or gpu (ManiSkill's
+    /// batched GPU simulation, all B envs in one process; needs CUDA).
+    #[arg(long, default_value = "cpu", value_name = "cpu|gpu")]
+    sim_backend: String,
     /// Batch steps per policy (default: 20000 random, 300 sta-small, 60 sta-paper; ManiSkill
     /// tasks: 400, 200, 60, divided by B for B > 1, at least 20).
     #[arg(long, value_name = "N")]
@@ -67,8 +75,10 @@ struct Row {
     policy: String,
     camera: bool,
     num_envs: usize,
-    /// ManiSkill worker processes (0: in this process; embedded tasks: 0).
+    /// ManiSkill worker processes (0: in this process or on the GPU; embedded tasks: 0).
     workers: usize,
+    /// `cpu` or `gpu` (where the physics ran).
+    sim_backend: &'static str,
     step_mode: String,
     /// Threads of the policy step (0: the global pool).
     policy_threads: usize,
@@ -145,6 +155,7 @@ pub fn run(a: Args) -> Result<()> {
         image_size: a.image_size,
         max_episode_steps: None,
         workers: None,
+        sim_backend: SimBackend::parse(&a.sim_backend)?,
     };
     let mut rows: Vec<Row> = vec![];
     // The header comes after the first measurement: making a ManiSkill env with cameras may
@@ -162,7 +173,7 @@ pub fn run(a: Args) -> Result<()> {
             "CPU policy/sim"
         )
     };
-    let maniskill = a.env.starts_with("maniskill:");
+    let slow = backend_of(&a.env).slow_steps;
     let policy_threads = a.policy_threads;
     // A dedicated pool (its workers flush subnormals like the global one); kernels called
     // inside a pool's worker run sequentially, so 1 thread means a sequential policy step.
@@ -177,7 +188,7 @@ pub fn run(a: Args) -> Result<()> {
         .context("--policy-threads: cannot start the policy thread pool")?;
     // Default batch steps per policy (ManiSkill steps cost milliseconds, embedded ones µs).
     let default_steps = |policy: &str, b: usize| -> usize {
-        let base = match (maniskill, policy) {
+        let base = match (slow, policy) {
             (false, "random") => 20_000,
             (false, "sta-small") => 300,
             (false, _) => 60,
@@ -185,7 +196,7 @@ pub fn run(a: Args) -> Result<()> {
             (true, "sta-small") => 200,
             (true, _) => 60,
         };
-        if maniskill {
+        if slow {
             (base / b).max(20)
         } else {
             base
@@ -237,8 +248,7 @@ fn measure(
     default_steps: &dyn Fn(&str, usize) -> usize,
     pool: Option<&rayon::ThreadPool>,
 ) -> Result<Row> {
-    let maniskill = a.env.starts_with("maniskill:");
-    let workers = if maniskill {
+    let workers = if backend_of(&a.env).supports_workers && opts.sim_backend == SimBackend::Cpu {
         a.workers.unwrap_or(num_envs).min(num_envs)
     } else {
         0
@@ -289,6 +299,7 @@ fn measure(
         camera: a.camera,
         num_envs,
         workers,
+        sim_backend: opts.sim_backend.name(),
         step_mode: crosta_sim::eval::step_mode_name(if name == "random" {
             StepMode::Exact
         } else {

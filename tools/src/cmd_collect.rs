@@ -4,6 +4,7 @@
 
 use anyhow::{bail, Context, Result};
 use crosta_sim::collect_dataset::{collect_to_dataset, CollectOptions};
+use crosta_sim::registry::{backend_of, Backend, SimBackend};
 use crosta_sim::PerturbConfig;
 use crosta_ui::progress::Progress;
 use std::path::PathBuf;
@@ -57,6 +58,10 @@ pub struct Args {
     /// for any count) [default: one per core]; 0 = collect in this process on one env.
     #[arg(long, value_name = "W")]
     workers: Option<usize>,
+    /// Where ManiSkill physics runs: cpu (default) or gpu. Collection runs on cpu only: the
+    /// experts are per-env Python objects (docs/maniskill.md, GPU simulation).
+    #[arg(long, default_value = "cpu", value_name = "cpu|gpu")]
+    sim_backend: String,
     /// Step limit per episode (ManiSkill default: StackCube 200, others 250, room for recovery).
     #[arg(long, value_name = "N")]
     max_steps: Option<usize>,
@@ -97,7 +102,7 @@ fn parse_range<T: std::str::FromStr + PartialOrd + Copy>(flag: &str, s: &str) ->
 
 /// Builds the perturbation config from the flags.
 fn perturb_config(a: &Args) -> Result<PerturbConfig> {
-    let maniskill = a.env.starts_with("maniskill:");
+    let maniskill = backend_of(&a.env).backend == Backend::ManiSkill;
     let prob = a.perturb_prob.unwrap_or(if maniskill {
         MANISKILL_PERTURB_PROB
     } else {
@@ -136,6 +141,11 @@ pub fn run(a: Args) -> Result<()> {
     }
     if a.threads == 0 {
         bail!("--threads: expected at least 1, found 0");
+    }
+    if SimBackend::parse(&a.sim_backend)? == SimBackend::Gpu {
+        bail!(
+            "--sim-backend gpu: collection runs on cpu only (the ManiSkill experts are per-env Python objects, not batched); use eval or bench rollout on gpu"
+        );
     }
     use crosta_models::limits::{check, MAX_EPISODES, MAX_EPISODE_STEPS, MAX_IMAGE_SIDE};
     for (flag, v, max) in [
@@ -181,12 +191,12 @@ pub fn run(a: Args) -> Result<()> {
         image_size: a.image_size,
         episodes_per_shard,
         resume: a.resume,
-        threads: if a.env.starts_with("maniskill:") {
+        threads: if backend_of(&a.env).supports_workers {
             // CollectOptions::threads is the worker-process count on ManiSkill tasks.
             a.workers
                 .unwrap_or_else(|| crosta_sim::batch_env::worker_count(None, a.episodes))
         } else if a.workers.is_some() {
-            bail!("--workers applies to ManiSkill tasks; embedded tasks collect on --threads");
+            bail!("--workers applies to tasks whose simulator runs worker processes (ManiSkill); embedded tasks collect on --threads");
         } else {
             a.threads
         },

@@ -43,6 +43,10 @@ pub struct Args {
     /// --num-envs]; 0 = step them one after another in this process.
     #[arg(long, value_name = "W")]
     workers: Option<usize>,
+    /// Where ManiSkill physics runs: cpu (worker processes / in-process) or gpu (ManiSkill's
+    /// batched GPU simulation, all --num-envs envs in one process; needs CUDA).
+    #[arg(long, default_value = "cpu", value_name = "cpu|gpu")]
+    sim_backend: String,
     /// Transformer step mode: exact (window recompute) or cached (incremental).
     #[arg(long, default_value = "exact", value_name = "MODE")]
     step_mode: String,
@@ -100,6 +104,7 @@ pub fn run(a: Args) -> Result<()> {
         bf16_weights: a.bf16,
         int8_weights: a.int8,
         workers: a.workers,
+        sim_backend: crosta_sim::registry::SimBackend::parse(&a.sim_backend)?,
     };
     let r = evaluate(policy.as_ref(), &a.env, &opts)
         .with_context(|| format!("evaluating {} on {}", a.ckpt.display(), a.env))?;

@@ -1,35 +1,29 @@
 //! ManiSkill demonstrations collected in worker processes: `RemoteExpertEnv` is an env and its
-//! Python expert living in a worker (one env per worker), driven step by step by the same
-//! episode loop as in-process collection (`collect_episode_on`: the perturbation windows are
-//! planned here, in Rust); `collect_with_workers` runs W of them through the shared collection
-//! loop (`collect_parallel`: episode i from seed `seed + i`, appended at position i).
+//! Python expert living in a worker (one env per worker), an [`ExpertEnv`] driven step by step
+//! by the one episode loop of every backend (`collect::collect_episode_on`: the perturbation
+//! windows are planned here, in Rust); the one collector (`collect_dataset`) runs W of them
+//! in parallel (episode i from seed `seed + i`, appended at position i).
 //!
 //! Faults: when an episode fails (Python raised, or the worker died: killed, crashed) the
 //! worker is restarted and the episode retried once from its seed; a second failure stops the
 //! collection with an error naming the episode and the traceback's (or the dead worker's
 //! stderr's) last lines. Episodes before it are written, so `--resume` continues there.
 
-use super::collect::{collect_episode_on, expert_id, window_args, ExpertEnv, ExpertFlags};
+use super::collect::{flags_from_python, window_args, ExpertEnv, ExpertFlags};
 use super::env::{image_bytes, maniskill_seed, split_obs};
-use super::venv::venv_from_env;
 use super::worker::{CallError, Worker, WorkerConfig};
-use crate::collect_dataset::{
-    collect_parallel, episode_to_record, open_writer, CollectOptions, EpisodeCollector,
-};
 use crate::env::{Observation, StepInfo, StepResult};
 use crate::error::{Result, SimError};
 use crate::perturb::PerturbWindow;
-use crate::policy_runner::BridgeResult;
 use crosta_core::EnvSpec;
-use crosta_models::data::{Dataset, DatasetStats};
 use serde_json::json;
-use std::path::Path;
-use std::sync::Mutex;
 
 /// An env and its expert in a worker process.
 pub struct RemoteExpertEnv {
     cfg: WorkerConfig,
     worker: Worker,
+    /// The flags of the expert's last action (what the perturbation triggers see).
+    flags: ExpertFlags,
 }
 
 fn external(e: CallError) -> SimError {
@@ -57,6 +51,7 @@ impl RemoteExpertEnv {
                 Ok(RemoteExpertEnv {
                     cfg: cfg.clone(),
                     worker,
+                    flags: ExpertFlags::default(),
                 })
             })
             .collect()
@@ -104,7 +99,12 @@ impl ExpertEnv for RemoteExpertEnv {
         let header = json!({"cmd": "reset", "envs": [0], "seeds": [maniskill_seed(seed)],
                             "fresh_scene": true});
         let (_, blob) = self.worker.call(&header, &[]).map_err(external)?;
+        self.flags = ExpertFlags::default();
         self.observation(blob)
+    }
+
+    fn trigger_flags(&mut self) -> Result<ExpertFlags> {
+        Ok(self.flags)
     }
 
     fn act(&mut self, window: Option<&PerturbWindow>) -> Result<(Vec<f32>, ExpertFlags)> {
@@ -118,7 +118,8 @@ impl ExpertEnv for RemoteExpertEnv {
             .chunks_exact(4)
             .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
             .collect();
-        Ok((action, ExpertFlags::from_python(flags)))
+        self.flags = flags_from_python(flags);
+        Ok((action, self.flags))
     }
 
     fn step(&mut self, action: &[f32]) -> Result<StepResult> {
@@ -153,72 +154,13 @@ impl ExpertEnv for RemoteExpertEnv {
             },
         })
     }
-}
 
-/// Collects `opts.episodes` episodes of ManiSkill task `env_id` with step limit `steps` in
-/// `opts.threads` worker processes (see the module doc).
-pub fn collect_with_workers(
-    env_id: &str,
-    opts: &CollectOptions,
-    steps: usize,
-    out_dir: &Path,
-    progress: &mut dyn FnMut(usize, usize),
-) -> BridgeResult<DatasetStats> {
-    let expert_name = expert_id(env_id)?;
-    let cfg = WorkerConfig {
-        venv: venv_from_env()?,
-        env_id: env_id.to_string(),
-        max_episode_steps: Some(steps),
-        image_size: opts.camera.then_some(opts.image_size),
-    };
-    // One worker tells the spec the writer checks; the others start once episodes remain.
-    let mut envs = RemoteExpertEnv::start_many(&cfg, 1)?;
-    let spec = envs[0].spec().clone();
-    let full_id = format!("{}{env_id}", super::TASK_PREFIX);
-    let opts_stored = CollectOptions {
-        max_episode_steps: Some(spec.max_episode_steps),
-        ..opts.clone()
-    };
-    let mut writer = open_writer(&full_id, expert_name, &spec, &opts_stored, out_dir)?;
-    let start = writer.next_episode();
-    progress(start.min(opts.episodes), opts.episodes);
-    let workers = opts
-        .threads
-        .clamp(1, opts.episodes.saturating_sub(start).max(1));
-    if start < opts.episodes && workers > 1 {
-        envs.extend(RemoteExpertEnv::start_many(&cfg, workers - 1)?);
+    fn rebuild(&mut self) -> Result<bool> {
+        self.restart()?;
+        Ok(true)
     }
-    let started: Mutex<Vec<Option<RemoteExpertEnv>>> =
-        Mutex::new(envs.into_iter().map(Some).collect());
-    let make = |w: usize| -> BridgeResult<EpisodeCollector<'_>> {
-        let mut env = started.lock().unwrap_or_else(|p| p.into_inner())[w]
-            .take()
-            .expect("one env per worker");
-        Ok(Box::new(move |i: usize| {
-            let seed = opts.seed.wrapping_add(i as u64);
-            let ep = match collect_episode_on(&mut env, &opts.perturb, seed) {
-                Ok(ep) => ep,
-                Err(first) => {
-                    eprintln!(
-                        "\nepisode {i} (seed {seed}) failed, restarting its worker (pid {}) and retrying: {first}",
-                        env.pid()
-                    );
-                    env.restart()?;
-                    collect_episode_on(&mut env, &opts.perturb, seed).map_err(|e| {
-                        SimError::External(format!(
-                            "episode {i} (seed {seed}) failed twice (the collection resumes at it with --resume): {e}"
-                        ))
-                    })?
-                }
-            };
-            Ok(episode_to_record(&ep, expert_name))
-        }))
-    };
-    collect_parallel(start, opts.episodes, workers, &make, &mut |i, rec| {
-        writer.append(rec)?;
-        progress(i + 1, opts.episodes);
-        Ok(())
-    })?;
-    writer.finish()?;
-    Ok(DatasetStats::of(&Dataset::open(out_dir)?))
+
+    fn describe(&self) -> String {
+        format!("its worker (pid {})", self.pid())
+    }
 }

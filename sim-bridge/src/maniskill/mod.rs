@@ -32,6 +32,7 @@
 pub mod collect;
 pub mod collect_workers;
 mod env;
+pub mod gpu;
 pub mod import;
 mod pool;
 mod python;
@@ -47,12 +48,96 @@ pub use pool::{make_worker_pool, WorkerPool};
 pub use render::{allow_reexec as allow_cpu_render_reexec, CpuRender, RENDER_ACTIVE_VAR};
 pub use venv::{inspect_venv, venv_dir, venv_from_env, VenvInfo, VENV_ENV_VAR};
 
+use crate::batch_env::BatchEnv;
+use crate::collect::ExpertEnv;
+use crate::collect_dataset::CollectOptions;
 use crate::env::Env;
-use crate::error::Result;
-use crate::registry::EnvOptions;
+use crate::error::{Result, SimError};
+use crate::registry::{
+    local_batch, BackendInfo, EnvOptions, SimBackend, Simulator, MANISKILL_INFO,
+};
 
 /// Task-id prefix the registry routes here: `maniskill:<ManiSkill env id>`.
-pub const TASK_PREFIX: &str = "maniskill:";
+pub const TASK_PREFIX: &str = crate::registry::MANISKILL_PREFIX;
+
+/// The ManiSkill simulator as the registry knows it.
+pub struct ManiSkill;
+
+/// The ManiSkill env id of task id `id` (`maniskill:StackCube-v1` → `StackCube-v1`).
+fn env_id_of(id: &str) -> Result<&str> {
+    id.strip_prefix(TASK_PREFIX).ok_or_else(|| {
+        SimError::InvalidOption(format!(
+            "`{id}` is not a ManiSkill task id ({TASK_PREFIX}<id>)"
+        ))
+    })
+}
+
+impl Simulator for ManiSkill {
+    fn info(&self) -> BackendInfo {
+        MANISKILL_INFO
+    }
+
+    fn make_env(&self, id: &str, opts: &EnvOptions) -> Result<Box<dyn Env>> {
+        make_maniskill(env_id_of(id)?, opts)
+    }
+
+    /// GPU simulation (`gpu`), worker processes, or (`workers = Some(0)`) in this process.
+    fn make_batch(&self, id: &str, opts: &EnvOptions, n: usize) -> Result<Box<dyn BatchEnv>> {
+        if opts.sim_backend == SimBackend::Gpu {
+            let envs = gpu::GpuEnvs::new(env_id_of(id)?, opts, n, gpu::PHYSX_CUDA)?;
+            return Ok(Box::new(envs));
+        }
+        if let Some(pool) = make_worker_pool(id, opts, n)? {
+            return Ok(Box::new(pool));
+        }
+        local_batch(&|| self.make_env(id, opts), n)
+    }
+
+    /// The step limit defaults to `collect::default_collect_steps` (room for recovery).
+    fn collect_settings(
+        &self,
+        id: &str,
+        opts: &CollectOptions,
+    ) -> Result<(CollectOptions, &'static str)> {
+        let env_id = env_id_of(id)?;
+        let expert = collect::expert_id(env_id)?;
+        let steps = opts
+            .max_episode_steps
+            .unwrap_or_else(|| collect::default_collect_steps(env_id));
+        let stored = CollectOptions {
+            max_episode_steps: Some(steps),
+            ..opts.clone()
+        };
+        Ok((stored, expert))
+    }
+
+    /// `opts.threads` worker processes (one env each), or with 0 one env in this process.
+    fn expert_envs(
+        &self,
+        id: &str,
+        opts: &CollectOptions,
+        count: usize,
+    ) -> Result<Vec<Box<dyn ExpertEnv>>> {
+        let env_id = env_id_of(id)?;
+        if opts.threads == 0 {
+            return (0..count)
+                .map(|_| -> Result<Box<dyn ExpertEnv>> {
+                    Ok(Box::new(collect::in_process(env_id, opts)?))
+                })
+                .collect();
+        }
+        let cfg = worker::WorkerConfig {
+            venv: venv_from_env()?,
+            env_id: env_id.to_string(),
+            max_episode_steps: opts.max_episode_steps,
+            image_size: opts.camera.then_some(opts.image_size),
+        };
+        Ok(collect_workers::RemoteExpertEnv::start_many(&cfg, count)?
+            .into_iter()
+            .map(|e| Box::new(e) as Box<dyn ExpertEnv>)
+            .collect())
+    }
+}
 
 /// The four paper tasks (any other ManiSkill id is tried as well).
 pub const PAPER_TASKS: [&str; 4] = [

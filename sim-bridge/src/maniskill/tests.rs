@@ -297,13 +297,24 @@ fn maniskill_expert_collection_training_and_evaluation() {
         Some(collect::default_collect_steps("StackCube-v1")),
     )
     .unwrap();
-    let expert = collect::ManiSkillExpert::new(&env).unwrap();
     inject_step_error(&env);
     let original = super::python::with_python(|py| env.py_bridge().bind(py).as_ptr() as usize);
+    let expert_env = collect::InProcess::new(&mut env).unwrap();
     let mut calls = vec![];
-    let stats = collect::collect_into(&mut env, expert, &opts, &data, &mut |d, t| {
-        calls.push((d, t))
-    })
+    let stored = CollectOptions {
+        max_episode_steps: Some(collect::default_collect_steps("StackCube-v1")),
+        threads: 0,
+        ..opts.clone()
+    };
+    let stats = crate::collect_dataset::collect_with(
+        "maniskill:StackCube-v1",
+        &stored,
+        "maniskill-ik-stackcube-v1",
+        vec![Box::new(expert_env)],
+        &data,
+        &mut |d, t| calls.push((d, t)),
+        &|_| unreachable!("one in-process env"),
+    )
     .expect("collection survives one Python error");
     assert_eq!(calls.last(), Some(&(2, 2)));
     let now = super::python::with_python(|py| env.py_bridge().bind(py).as_ptr() as usize);
@@ -624,4 +635,126 @@ fn maniskill_stackcube_cameras_render() {
         "hand_camera did not change"
     );
     println!("{CAMERAS_OK}");
+}
+
+/// The batched (GPU) backend's code path on the CPU: `BatchBridge` with physx_cpu and one env
+/// steps exactly like `ManiSkillEnv` (same seed, same actions, same observations, same
+/// auto-reset to the next seed), so what runs on a GPU is this code with N envs.
+#[test]
+fn maniskill_batched_backend_on_cpu_matches_the_single_env() {
+    use crate::batch_env::BatchEnv;
+    let Some(venv) = venv_or_skip("maniskill_batched_backend_on_cpu_matches_the_single_env") else {
+        return;
+    };
+    let opts = EnvOptions {
+        max_episode_steps: Some(6),
+        ..EnvOptions::default()
+    };
+    let mut batched = gpu::GpuEnvs::new("StackCube-v1", &opts, 1, gpu::PHYSX_CPU).unwrap();
+    let mut single = ManiSkillEnv::with_venv(venv, "StackCube-v1", Some(6)).unwrap();
+    assert_eq!(batched.spec(), single.spec());
+    let first = batched.reset_all(&[17]);
+    assert_eq!(first[0], single.reset(17));
+    let mut rng = SplitMix64::new(5);
+    let mut ended = 0;
+    for t in 0..9 {
+        let a = random_action(&mut rng, single.spec().action_dim);
+        let st = batched.step_all(&a, &[true], &[18]).unwrap()[0]
+            .take()
+            .expect("an active env steps");
+        let r = single.step(&a).unwrap();
+        assert_eq!(st.result.obs, r.obs, "step {t}");
+        assert_eq!(
+            (
+                st.result.reward,
+                st.result.terminated,
+                st.result.truncated,
+                st.result.success
+            ),
+            (r.reward, r.terminated, r.truncated, r.success),
+            "step {t}"
+        );
+        assert_eq!(
+            st.result.info.elapsed_steps, r.info.elapsed_steps,
+            "step {t}"
+        );
+        assert_eq!(st.next.is_some(), r.done(), "step {t}");
+        if let Some(next) = st.next {
+            assert_eq!(
+                next,
+                single.reset(18),
+                "the next episode starts from its seed"
+            );
+            ended += 1;
+        }
+    }
+    assert_eq!(ended, 1, "a 6-step limit ends the episode once in 9 steps");
+    // Too many envs for the CPU backend, cameras, and bad actions are clear errors.
+    assert!(gpu::GpuEnvs::new("StackCube-v1", &opts, 2, gpu::PHYSX_CPU).is_err());
+    let cams = EnvOptions {
+        camera: true,
+        ..opts.clone()
+    };
+    let e = gpu::GpuEnvs::new("StackCube-v1", &cams, 1, gpu::PHYSX_CPU)
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("cameras"), "{e}");
+    assert!(batched.step_all(&[f32::NAN; 8], &[true], &[0]).is_err());
+}
+
+/// The real GPU backend (`--sim-backend gpu`): runs where torch sees CUDA, else prints why it
+/// is skipped; either way asking for it without CUDA must be a clear one-line error.
+#[test]
+fn maniskill_gpu_backend_steps_batches_or_says_why_not() {
+    use crate::registry::{make_batch, SimBackend};
+    let Some(venv) = venv_or_skip("maniskill_gpu_backend_steps_batches_or_says_why_not") else {
+        return;
+    };
+    let opts = EnvOptions {
+        max_episode_steps: Some(20),
+        sim_backend: SimBackend::Gpu,
+        ..EnvOptions::default()
+    };
+    if !gpu::cuda_available(&venv).unwrap() {
+        let e = make_batch("maniskill:StackCube-v1", &opts, 4)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("needs a CUDA GPU") && !e.contains('\n'), "{e}");
+        eprintln!(
+            "skipping the GPU part of maniskill_gpu_backend_steps_batches_or_says_why_not: torch.cuda.is_available() is false on this machine"
+        );
+        return;
+    }
+    let n = 4;
+    let mut v = crate::vec_env::VecEnv::make("maniskill:StackCube-v1", &opts, n, 100).unwrap();
+    let a = v.spec().action_dim;
+    let obs = v.reset();
+    assert_eq!(obs.batch, n);
+    // Env i's first observation depends on its seed only: seed 101 (env 1 here) gives the
+    // same start as env 0 of a batch whose base seed is 101.
+    let mut w = crate::vec_env::VecEnv::make("maniskill:StackCube-v1", &opts, n, 101).unwrap();
+    let wobs = w.reset();
+    let p = v.spec().proprio_dim + v.spec().extero_dim;
+    let row = |o: &crate::vec_env::BatchObs, i: usize| {
+        let mut r = o.proprio[i * o.proprio_dim..(i + 1) * o.proprio_dim].to_vec();
+        r.extend_from_slice(&o.extero[i * o.extero_dim..(i + 1) * o.extero_dim]);
+        r
+    };
+    assert_eq!(row(&obs, 1).len(), p);
+    for (x, y) in row(&obs, 1).iter().zip(row(&wobs, 0)) {
+        assert!((x - y).abs() < 1e-4, "{x} vs {y}");
+    }
+    let mut rng = SplitMix64::new(3);
+    let mut finished = 0;
+    for _ in 0..25 {
+        let actions: Vec<f32> = (0..n * a).map(|_| rng.range(-1.0, 1.0)).collect();
+        let st = v.step(&actions).unwrap();
+        assert!(st.obs.proprio.iter().all(|x| x.is_finite()));
+        finished += st.finished.len();
+    }
+    assert!(
+        finished >= n,
+        "a 20-step limit ends every env's episode in 25 steps"
+    );
 }

@@ -365,6 +365,7 @@ fn evaluate_variant(
         int8_weights: false,
         // ManiSkill: the envs in worker processes, one per core (EvalOptions::workers).
         workers: None,
+        ..EvalOptions::default()
     };
     let t0 = Instant::now();
     let r = evaluate(policy, &cell.task, &opts)

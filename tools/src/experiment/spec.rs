@@ -347,8 +347,8 @@ pub fn known_tasks() -> Vec<String> {
     v
 }
 
-/// Prefix of ManiSkill task ids.
-pub const MANISKILL_PREFIX: &str = "maniskill:";
+/// Prefix of ManiSkill task ids (the registry's).
+pub use crosta_sim::registry::MANISKILL_PREFIX;
 
 fn check_task(origin: &str, i: usize, t: &str) -> SpecResult<()> {
     let known = known_tasks();
