@@ -116,7 +116,7 @@ impl GpuEnvs {
     /// Rows `[k, S]` of a float32 array as observations.
     fn rows(&self, flat: Vec<f32>, what: &str) -> Result<Vec<Observation>> {
         let s = self.spec.proprio_dim + self.spec.extero_dim;
-        if s == 0 || flat.len() % s != 0 {
+        if s == 0 || !flat.len().is_multiple_of(s) {
             return Err(SimError::External(format!(
                 "batched ManiSkill {what}: {} values are not rows of {s}",
                 flat.len()
