@@ -2,7 +2,8 @@
 # The project's test command (README): makes sure the ManiSkill/PyTorch virtualenv exists
 # (tools/setup-maniskill.sh, idempotent: a no-op when it is already set up) together with the
 # CPU-render runtime for camera observations (--cpu-render: ~70 s and 64 MB the first time),
-# then runs the workspace tests — which include the PyTorch-twin equality tests and the
+# then builds the `crosta` Python module into the venv (tools/setup-python-module.sh) and runs
+# the workspace tests — which include the PyTorch-twin equality tests and the
 # torchrun/DDP training test (tools/tests/torch_train.rs, ~1-2 min) — and the real-ManiSkill
 # tests. If only the --cpu-render part fails (e.g. no Debian archive reachable), the venv is
 # still set up and the camera test skips itself, saying why.
@@ -16,6 +17,12 @@ if [ "${CROSTA_SKIP_VENV_SETUP:-0}" != "1" ]; then
     echo "test.sh: tools/setup-maniskill.sh --cpu-render failed; setting up without camera rendering" >&2
     tools/setup-maniskill.sh
   fi
+fi
+# The `crosta` Python module (python/) into the venv (idempotent; tools/setup-python-module.sh);
+# once installed, its test (tools/tests/python_module.rs) must run, not skip.
+if [ "${CROSTA_SKIP_VENV_SETUP:-0}" != "1" ] && [ -x "$VENV/bin/python" ]; then
+  tools/setup-python-module.sh --venv "$VENV"
+  export CROSTA_REQUIRE_PYTHON_MODULE=1
 fi
 cargo test --workspace
 if [ -x "$VENV/bin/python" ]; then

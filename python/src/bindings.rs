@@ -113,6 +113,10 @@ fn contiguous<T: Element + Copy>(
     let ro = a
         .try_readonly()
         .map_err(|e| value_err(format!("{}: cannot read the array ({e})", exp.key)))?;
+    // `as_slice` also accepts Fortran order, whose elements are not in row-major order.
+    if !ro.is_c_contiguous() {
+        return Ok(None);
+    }
     Ok(ro.as_slice().ok().map(|s| Array {
         shape: ro.shape().to_vec(),
         data: s.to_vec(),

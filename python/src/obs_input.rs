@@ -126,7 +126,11 @@ impl ObsLayout {
                     shape: vec![b, c.height, c.width, 3],
                 })
                 .collect(),
-            cameras: spec.cameras.iter().map(|c| format!("{:?}", c.name)).collect(),
+            cameras: spec
+                .cameras
+                .iter()
+                .map(|c| format!("{:?}", c.name))
+                .collect(),
             extero_present: Expected {
                 key: key("extero_present"),
                 dtype: Dtype::Bool,

@@ -15,7 +15,9 @@
 //! stepper), `ort` (the twin's cached step exported with `torch.onnx.export`, caches as explicit
 //! inputs/outputs, run by onnxruntime with 2 intra-op threads; decoder archs on state
 //! observations; before timing, its actions over a 2(k+1)-step sequence are checked against
-//! crosta's, relative error ≤ 1e-3). Every row is one step on a warm state (k+1 steps taken
+//! crosta's, relative error ≤ 1e-3), `crosta-py` (the `crosta` row's step called from the venv's
+//! Python through the `crosta` extension module, `python/bench_step.py`, numpy in and out;
+//! needs `tools/setup-python-module.sh`). Every row is one step on a warm state (k+1 steps taken
 //! first); crosta, torch and ORT all use 2 threads (torch.set_num_threads(2); crosta's pool as
 //! configured, `RAYON_NUM_THREADS`). Every row records the CPU model and crosta's ISA path
 //! (`crosta_core::cpu::isa_name`, capped by `CROSTA_ISA`).
@@ -57,7 +59,7 @@ pub struct Args {
     #[arg(long)]
     pub no_torch: bool,
     /// Impls to time (comma-separated: crosta, crosta-bf16, crosta-int8, crosta-exact,
-    /// torch-window, torch-cached, ort; default all that apply).
+    /// torch-window, torch-cached, ort, crosta-py; default all that apply).
     #[arg(long, value_delimiter = ',')]
     pub impls: Vec<String>,
     /// Time budget per row in seconds (default 0.6, quick 0.15; at most 500 reps per row).
@@ -336,6 +338,64 @@ fn torch_rows(py: &Path, case: &TorchCase, budget: f64, min_reps: usize) -> Resu
     serde_json::from_str(line).with_context(|| format!("bad torch rows: {line}"))
 }
 
+/// The venv python (as for the torch rows) if it can `import crosta` (the extension module);
+/// else None, with a note.
+fn module_python(venv: Option<&Path>) -> Option<PathBuf> {
+    let py = find_python(venv).filter(|p| {
+        std::process::Command::new(p)
+            .args(["-c", "import crosta"])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    });
+    if py.is_none() {
+        eprintln!("note: no python with the crosta module: crosta-py rows skipped (tools/setup-python-module.sh)");
+    }
+    py
+}
+
+/// The `crosta-py` rows: `python/bench_step.py` times the step of `ckpt` through the module.
+fn module_rows(
+    py: &Path,
+    ckpt: &Path,
+    label: &str,
+    batches: &[usize],
+    budget: f64,
+    min_reps: usize,
+) -> Result<Vec<Row>> {
+    let script = [
+        PathBuf::from("python/bench_step.py"),
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../python/bench_step.py"),
+    ]
+    .into_iter()
+    .find(|p| p.exists())
+    .context("python/bench_step.py not found")?;
+    let batches: Vec<String> = batches.iter().map(|b| b.to_string()).collect();
+    let out = std::process::Command::new(py)
+        .arg(&script)
+        .arg("--ckpt")
+        .arg(ckpt)
+        .args(["--label", label, "--batches", &batches.join(",")])
+        .args([
+            "--budget",
+            &budget.to_string(),
+            "--min-reps",
+            &min_reps.to_string(),
+        ])
+        .output()
+        .with_context(|| format!("cannot run {}", py.display()))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        bail!("bench_step.py failed: {}", err.lines().last().unwrap_or(""));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('['))
+        .unwrap_or("[]");
+    serde_json::from_str(line).with_context(|| format!("bad crosta-py rows: {line}"))
+}
+
 fn print_table(rows: &[Row]) {
     let impls = [
         "crosta",
@@ -345,12 +405,23 @@ fn print_table(rows: &[Row]) {
         "torch-window",
         "torch-cached",
         "ort",
+        "crosta-py",
     ];
     let on = crate::experiment::machine::RunOn::here();
     println!("CPU {} · crosta ISA path {}", on.cpu_model, on.isa);
     println!(
-        "{:<7} {:<10} {:>5} {:>12} {:>12} {:>12} {:>13} {:>13} {:>13} {:>12}",
-        "arch", "config", "B", impls[0], impls[1], impls[2], impls[3], impls[4], impls[5], impls[6]
+        "{:<7} {:<10} {:>5} {:>12} {:>12} {:>12} {:>13} {:>13} {:>13} {:>12} {:>12}",
+        "arch",
+        "config",
+        "B",
+        impls[0],
+        impls[1],
+        impls[2],
+        impls[3],
+        impls[4],
+        impls[5],
+        impls[6],
+        impls[7]
     );
     let mut keys: Vec<(String, String, usize)> = Vec::new();
     for r in rows {
@@ -366,7 +437,7 @@ fn print_table(rows: &[Row]) {
                 .map_or("-".to_string(), |r| format!("{:.3} ms", r.median_ms))
         };
         println!(
-            "{:<7} {:<10} {:>5} {:>12} {:>12} {:>12} {:>13} {:>13} {:>13} {:>12}",
+            "{:<7} {:<10} {:>5} {:>12} {:>12} {:>12} {:>13} {:>13} {:>13} {:>12} {:>12}",
             arch,
             config,
             b,
@@ -376,7 +447,8 @@ fn print_table(rows: &[Row]) {
             cell(impls[3]),
             cell(impls[4]),
             cell(impls[5]),
-            cell(impls[6])
+            cell(impls[6]),
+            cell(impls[7])
         );
     }
 }
@@ -406,7 +478,7 @@ pub fn run(args: Args) -> Result<()> {
     if !(budget.is_finite() && budget >= 0.0) {
         bail!("--budget: expected seconds ≥ 0, got {budget}");
     }
-    const IMPLS: [&str; 7] = [
+    const IMPLS: [&str; 8] = [
         "crosta",
         "crosta-bf16",
         "crosta-int8",
@@ -414,6 +486,7 @@ pub fn run(args: Args) -> Result<()> {
         "torch-window",
         "torch-cached",
         "ort",
+        "crosta-py",
     ];
     if let Some(bad) = args.impls.iter().find(|i| !IMPLS.contains(&i.as_str())) {
         bail!(
@@ -435,6 +508,9 @@ pub fn run(args: Args) -> Result<()> {
             }
         }
     };
+    let module_py = want("crosta-py")
+        .then(|| module_python(args.venv.as_deref()))
+        .flatten();
     let dir = std::env::temp_dir().join(format!("crosta-bench-policy-{}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut rows = Vec::new();
@@ -528,6 +604,22 @@ pub fn run(args: Args) -> Result<()> {
                 );
             }
             torch_impls.push((b, recompute));
+        }
+        if let Some(py) = &module_py {
+            let ckpt = dir.join(format!("{}-{label}-py.safetensors", arch.name()));
+            save_policy(&ckpt, policy.as_ref(), &BTreeMap::new())?;
+            match module_rows(py, &ckpt, &label, &batches, budget, min_reps) {
+                Ok(r) => {
+                    for x in &r {
+                        eprintln!(
+                            "{} {} B={} {}: {:.3} ms",
+                            x.arch, x.config, x.batch, x.imp, x.median_ms
+                        );
+                    }
+                    rows.extend(r);
+                }
+                Err(e) => eprintln!("note: crosta-py rows skipped: {e:#}"),
+            }
         }
         let Some(py) = py.as_ref().filter(|_| !torch_failed) else {
             continue;
