@@ -20,3 +20,11 @@ pub mod obs_input;
 
 #[cfg(feature = "python")]
 mod bindings;
+
+/// The module's Rust allocations (tensors, caches, the actions handed to numpy, which Rust
+/// also frees) reuse large freed blocks, as in the `crosta` binary: glibc would `mmap` and
+/// unmap them every step (`crosta_core::block_cache`). Python's and numpy's own allocations
+/// are untouched.
+#[cfg(feature = "python")]
+#[global_allocator]
+static ALLOCATOR: crosta_core::block_cache::BlockCache = crosta_core::block_cache::BlockCache;
