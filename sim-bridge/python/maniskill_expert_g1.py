@@ -21,7 +21,10 @@ is — and then
    sideways in the start pose, clear of the box, until it faces the box;
 2. gives each hand a target on the box's end face (its ±x face, 9 cm toward the robot, 5 cm
    above the centre) with the palm facing the face and the fingers level, pointing away from
-   the robot: first 10 cm above and 8 cm outside the face, then down, then `SQUEEZE` inside it
+   the robot — on the near end of a turned box the target slides along the face away from the
+   robot until the pre-grasp lies `MIN_DEPTH` in front of the root (nearer, the forearm cannot
+   lie behind a hand whose fingers point away, and the hand circled over the face without
+   coming down): first 10 cm above and 8 cm outside the face, then down, then `SQUEEZE` inside it
    — the arms' PD drives pressing on the box are the squeeze force (arm gain doubled while
    pressing, `SQUEEZE_GAIN`, so a box near the arms' full reach is held too; fingers flat; the
    thumbs, which stick out of the palm, hook round the box's near edge). When the box is seen
@@ -58,18 +61,18 @@ down off the goal table's success region). A grip given up over the goal table i
 judged by where the box lands: ManiSkill ends the episode as a success as soon as the box rests
 there released, so a flag would count a recovery that never happened.
 
-Measured (`crosta collect --env maniskill:UnitreeG1TransportBox-v1 --episodes 60 --seed 0`, the
-defaults: perturb-prob 0.8, windows of 15–25 steps, 250-step limit): success 0.667, recovery
-episodes 0.483 — the recovery floor (0.4) is met, the success floor (0.7) is not. Unperturbed
-episodes are the weak part: 8 of 13 succeed (the earlier expert, before the carry-window drop,
-fails 4 of the same 5 seeds); perturbed ones succeed 32 of 47, 27 of them after a failure.
+Measured: docs/maniskill.md §7 and the README's ManiSkill table (60 episodes from seed 0, and
+30 from seed 1000 to check it is not fitted to the first 60).
 
-What fails when it fails: a box turned near 30 degrees (the most the task's reset turns it)
-leaves a hand's over-the-face target out of reach, and the hands circle over the box without
-coming down (most unperturbed failures); a box lying far (y beyond about -0.45) or turned by a
-perturbed squeeze leaves the spread arms' reach, so the squeeze never closes (or holds too weakly and
-drops it again) and the expert retries until the step limit; a box dropped onto the floor
-cannot be reached (the legs are fixed).
+What fails when it fails: a box lying toward one end of the robot's reach (x ≳ 0.04, its far
+end beyond the spread arms) — the two-hand least squares turns the torso toward the far hand,
+the near arm then reaches across the body, its joints stall against it at the squeeze, and
+the far hand alone pushes the box further away (then out of reach: the hands stop short and
+the expert retries until the step limit); a box turned by a perturbed squeeze or pushed beyond
+y ≈ -0.45 leaves the spread arms' reach the same way, or is held too weakly and dropped again;
+a box dropped onto the floor cannot be reached (the legs are fixed). The hands reach the faces
+at different times, so the first squeeze often pushes the box a few centimetres and misses
+(flagged; the re-grasp that follows usually holds).
 """
 
 import numpy as np
@@ -102,6 +105,8 @@ MAX_TORSO_STEP = 0.06  # largest torso turn asked per step (rad)
 BOX_HALF = np.array([0.18, 0.12, 0.12])
 GRASP_Z = 0.05  # hand targets this high above the box centre (m)
 EDGE_IN = 0.03  # hand targets this far in from the face edge nearest the robot (m)
+MIN_DEPTH = 0.24  # pre-grasp targets at least this far in front of the robot root (m, along
+# the line to the box): nearer, the forearm cannot lie behind a hand whose fingers point away
 ABOVE = 0.10  # hands come down outside the faces from this high above the grasp points (m)
 OUTSIDE = 0.08  # pre-grasp distance outside the face (m)
 SQUEEZE = 0.06  # squeeze target of the tcp inside the face (m; the fingers lie 3.9 cm outward of it)
@@ -275,9 +280,20 @@ class UnitreeG1TransportBoxExpert:
         a = a if a @ left_dir > 0 else -a  # toward the robot's left
         b = b if b @ fwd < 0 else -b  # toward the robot
         up = np.array([0.0, 0.0, GRASP_Z])
-        side = b * (other_half - EDGE_IN) + up
-        left = box_p + a * (half - inset) + side
-        right = box_p - a * (half - inset) + side
+        root = np.asarray(self.root.p[:2], dtype=np.float64)
+        along = other_half - EDGE_IN
+        toward = min(float(b @ fwd), -1e-3)  # < 0: b points toward the robot
+
+        def slide(face_dir):
+            # How far toward the robot along the face the grasp sits: `EDGE_IN` from the near
+            # edge, or less where that would bring the pre-grasp nearer than `MIN_DEPTH` to the
+            # body (the near end of a turned box), so the forearm fits in front of the hand.
+            pre = box_p[:2] + face_dir[:2] * (half + OUTSIDE)
+            depth = float((pre - root) @ fwd[:2])
+            return float(np.clip((depth - MIN_DEPTH) / -toward, -along, along))
+
+        left = box_p + a * (half - inset) + b * slide(a) + up
+        right = box_p - a * (half - inset) + b * slide(-a) + up
         return (left, -a, -b), (right, a, -b)
 
     def hands_frame(self):
