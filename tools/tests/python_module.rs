@@ -12,7 +12,7 @@
 //! `CROSTA_REQUIRE_PYTHON_MODULE=1` (tools/test.sh sets it after installing the module), when
 //! that is a failure.
 
-use crosta_autograd::SafeWriter;
+use crosta_core::io::SafeWriter;
 use crosta_core::rng::{normal_tensor, Rng};
 use crosta_core::{CameraSpec, EnvSpec, Tensor, TensorU8};
 use crosta_models::{
