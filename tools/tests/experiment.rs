@@ -606,3 +606,83 @@ fn a_cell_with_equal_settings_is_copied_from_another_experiment() {
     assert!(!err.contains("trained cell copied from"), "{err}");
     assert!(!cell_b.join("reused.json").exists());
 }
+
+#[test]
+fn done_cells_are_restored_from_a_committed_results_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = spec("\"nohist\"", "0, 1", 10, "", "\"full\"");
+    let sp = write_spec(tmp.path(), &text);
+    let out_a = tmp.path().join("out-a");
+    run_exp(&sp, &out_a, &[]);
+    let committed = tmp.path().join("results.json");
+    std::fs::copy(out_a.join("results.json"), &committed).unwrap();
+
+    // A new machine: only the results file is left. Restored, the report is the same and
+    // `run` has nothing to train.
+    let out_b = tmp.path().join("out-b");
+    let restore = |spec: &Path, out: &Path, from: &Path| {
+        crosta(&[
+            "experiment",
+            "restore",
+            spec.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--from",
+            from.to_str().unwrap(),
+        ])
+    };
+    let o = restore(&sp, &out_b, &committed);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("2 cells restored"), "{err}");
+    run_ok(&[
+        "experiment",
+        "report",
+        sp.to_str().unwrap(),
+        "--out",
+        out_b.to_str().unwrap(),
+    ]);
+    assert_eq!(numbers(&out_a), numbers(&out_b));
+    run_exp(&sp, &out_b, &[]);
+    assert!(!cell_dir(&out_b, "a", "nohist", 0).join("run").exists());
+    assert_eq!(numbers(&out_a), numbers(&out_b));
+    let sessions = |o: &Path| -> usize {
+        serde_json::from_str::<Value>(&text(&o.join("sessions.json"))).unwrap()
+            .as_array()
+            .unwrap()
+            .len()
+    };
+    assert_eq!(sessions(&out_b), sessions(&out_a) + 1);
+
+    // A restored cell has no checkpoint: a new evaluation variant is a clear error.
+    let more = write_spec(tmp.path(), &text.replace("\"full\"]", "\"full\", \"masked\"]"));
+    let o = crosta(&[
+        "experiment",
+        "run",
+        more.to_str().unwrap(),
+        "--out",
+        out_b.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("restored from a results file"), "{err}");
+
+    // Changed settings are refused, whether the file carries each cell's settings or (as
+    // files written before restore existed) only the resolved spec.
+    let mut legacy: Value = serde_json::from_str(&text(&committed)).unwrap();
+    for c in legacy["cells"].as_array_mut().unwrap() {
+        c.as_object_mut().unwrap().remove("settings");
+    }
+    let legacy_file = tmp.path().join("legacy.json");
+    std::fs::write(&legacy_file, legacy.to_string()).unwrap();
+    let longer = write_spec(tmp.path(), &text.replace("steps = 10", "steps = 11"));
+    for from in [&committed, &legacy_file] {
+        let out_c = tmp.path().join(format!("out-c-{}", from.file_stem().unwrap().to_string_lossy()));
+        let o = restore(&longer, &out_c, from);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{err}");
+        assert!(err.contains("0 cells restored") && err.contains("train.steps"), "{err}");
+        let o = restore(&sp, &out_c, from);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("2 cells restored"), "{err}");
+    }
+}

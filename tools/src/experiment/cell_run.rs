@@ -304,6 +304,14 @@ fn evaluate_cell(
             _ => {
                 rep.stage(format!("{id}: evaluating ({})", v.name()), frac);
                 if policy.is_none() {
+                    if !ckpt.exists() && super::restore::is_restored(dir) {
+                        anyhow::bail!(
+                            "{id}: restored from a results file without checkpoints, so it cannot \
+                             be evaluated under `{}`; delete {} to retrain it",
+                            v.name(),
+                            dir.display()
+                        );
+                    }
                     policy = Some(
                         load_policy(&ckpt)
                             .with_context(|| format!("{id}: loading {}", ckpt.display()))?,

@@ -414,6 +414,7 @@ figures = ["main", "masking", "history", "teaser"]
                     status: Status::Done,
                     train: None,
                     evals,
+                    settings: None,
                 }
             })
             .collect();

@@ -17,6 +17,7 @@ mod progress;
 mod records;
 mod report;
 mod results;
+mod restore;
 mod reuse;
 mod runner;
 mod spec;
@@ -42,6 +43,19 @@ pub enum ExperimentCmd {
     Status(SpecArgs),
     /// (Re)write report.md, results.json and the figures from the finished cells.
     Report(SpecArgs),
+    /// Write the done cells of a committed results.json into the output directory (records
+    /// only, no checkpoints), so `run` on a new machine goes on where the study stood.
+    Restore(RestoreArgs),
+}
+
+/// Options of `crosta experiment restore`.
+#[derive(clap::Args, Debug)]
+pub struct RestoreArgs {
+    #[command(flatten)]
+    pub target: SpecArgs,
+    /// The results.json to restore from (e.g. experiments/results/<name>/results.json).
+    #[arg(long, value_name = "FILE")]
+    pub from: PathBuf,
 }
 
 /// SPEC and the output directory.
@@ -149,6 +163,29 @@ pub fn run(cmd: &ExperimentCmd) -> Result<()> {
             let spec = Spec::load(&a.spec)?;
             let out = a.out.clone().unwrap_or_else(|| default_out(&spec));
             print!("{}", status::render(&spec, &out));
+            Ok(())
+        }
+        ExperimentCmd::Restore(a) => {
+            let spec = Spec::load(&a.target.spec)?;
+            let out = a.target.out.clone().unwrap_or_else(|| default_out(&spec));
+            let r = restore::restore(&spec, &out, &a.from)?;
+            for id in &r.restored {
+                eprintln!("restored {id}");
+            }
+            for id in &r.already_done {
+                eprintln!("already done in {}: {id}", out.display());
+            }
+            for (id, why) in &r.refused {
+                eprintln!("not restored: {id}: {why}");
+            }
+            eprintln!(
+                "{} cells restored from {} into {} ({} already done, {} refused)",
+                r.restored.len(),
+                a.from.display(),
+                out.display(),
+                r.already_done.len(),
+                r.refused.len()
+            );
             Ok(())
         }
         ExperimentCmd::Report(a) => {

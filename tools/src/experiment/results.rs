@@ -75,6 +75,10 @@ pub struct CellResult {
     pub train: Option<TrainRecord>,
     /// Evaluation records by variant.
     pub evals: BTreeMap<String, EvalRecord>,
+    /// The cell's resolved settings (`cell.json`), so `experiment restore` can check them;
+    /// absent in files written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub settings: Option<serde_json::Value>,
 }
 
 /// Success over training seeds of one (task, demo, train variant, arch, eval variant).
@@ -145,6 +149,7 @@ fn cell_result(spec: &Spec, out: &Path, c: &Cell) -> CellResult {
         status: st.status,
         train: st.train,
         evals: st.evals,
+        settings: Some(c.settings(spec)),
     }
 }
 

@@ -72,7 +72,9 @@ pub fn find_trained(spec: &Spec, cell: &Cell, sources: &[PathBuf]) -> Option<Pat
         for demo in subdirs(&task_dir) {
             for variant in subdirs(&demo) {
                 let d = variant.join(&leaf);
-                let trained = read_json::<TrainRecord>(&d.join(TRAIN_FILE)).is_some();
+                // A restored cell has records but no checkpoints: nothing to copy.
+                let trained = read_json::<TrainRecord>(&d.join(TRAIN_FILE)).is_some()
+                    && !super::restore::is_restored(&d);
                 let same = read_json::<Value>(&d.join(CELL_FILE))
                     .is_some_and(|s| training_key(&s) == want);
                 if trained && same {
