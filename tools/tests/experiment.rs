@@ -610,8 +610,8 @@ fn a_cell_with_equal_settings_is_copied_from_another_experiment() {
 #[test]
 fn done_cells_are_restored_from_a_committed_results_file() {
     let tmp = tempfile::tempdir().unwrap();
-    let text = spec("\"nohist\"", "0, 1", 10, "", "\"full\"");
-    let sp = write_spec(tmp.path(), &text);
+    let spec_text = spec("\"nohist\"", "0, 1", 10, "", "\"full\"");
+    let sp = write_spec(tmp.path(), &spec_text);
     let out_a = tmp.path().join("out-a");
     run_exp(&sp, &out_a, &[]);
     let committed = tmp.path().join("results.json");
@@ -647,7 +647,8 @@ fn done_cells_are_restored_from_a_committed_results_file() {
     assert!(!cell_dir(&out_b, "a", "nohist", 0).join("run").exists());
     assert_eq!(numbers(&out_a), numbers(&out_b));
     let sessions = |o: &Path| -> usize {
-        serde_json::from_str::<Value>(&text(&o.join("sessions.json"))).unwrap()
+        serde_json::from_str::<Value>(&text(&o.join("sessions.json")))
+            .unwrap()
             .as_array()
             .unwrap()
             .len()
@@ -655,7 +656,15 @@ fn done_cells_are_restored_from_a_committed_results_file() {
     assert_eq!(sessions(&out_b), sessions(&out_a) + 1);
 
     // A restored cell has no checkpoint: a new evaluation variant is a clear error.
-    let more = write_spec(tmp.path(), &text.replace("\"full\"]", "\"full\", \"masked\"]"));
+    let sub = |name: &str| {
+        let d = tmp.path().join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    };
+    let more = write_spec(
+        &sub("more"),
+        &spec_text.replace("\"full\"]", "\"full\", \"masked\"]"),
+    );
     let o = crosta(&[
         "experiment",
         "run",
@@ -664,7 +673,10 @@ fn done_cells_are_restored_from_a_committed_results_file() {
         out_b.to_str().unwrap(),
     ]);
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("restored from a results file"), "{err}");
+    assert!(
+        !o.status.success() && err.contains("restored from a results file"),
+        "{err}"
+    );
 
     // Changed settings are refused, whether the file carries each cell's settings or (as
     // files written before restore existed) only the resolved spec.
@@ -674,13 +686,22 @@ fn done_cells_are_restored_from_a_committed_results_file() {
     }
     let legacy_file = tmp.path().join("legacy.json");
     std::fs::write(&legacy_file, legacy.to_string()).unwrap();
-    let longer = write_spec(tmp.path(), &text.replace("steps = 10", "steps = 11"));
+    let longer = write_spec(
+        &sub("longer"),
+        &spec_text.replace("steps = 10", "steps = 11"),
+    );
     for from in [&committed, &legacy_file] {
-        let out_c = tmp.path().join(format!("out-c-{}", from.file_stem().unwrap().to_string_lossy()));
+        let out_c = tmp.path().join(format!(
+            "out-c-{}",
+            from.file_stem().unwrap().to_string_lossy()
+        ));
         let o = restore(&longer, &out_c, from);
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(o.status.success(), "{err}");
-        assert!(err.contains("0 cells restored") && err.contains("train.steps"), "{err}");
+        assert!(
+            err.contains("0 cells restored") && err.contains("train.steps"),
+            "{err}"
+        );
         let o = restore(&sp, &out_c, from);
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains("2 cells restored"), "{err}");

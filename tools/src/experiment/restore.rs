@@ -93,7 +93,11 @@ pub fn restore(spec: &Spec, out: &Path, from: &Path) -> Result<RestoreSummary> {
         };
         let changed = match &r.settings {
             Some(s) => changed_keys(s, &cell.settings(spec), 3),
-            None => changed_keys(&cell_inputs(&old.spec, cell), &cell_inputs(&now_json, cell), 3),
+            None => changed_keys(
+                &cell_inputs(&old.spec, cell),
+                &cell_inputs(&now_json, cell),
+                3,
+            ),
         };
         if !changed.is_empty() {
             summary.refused.push((
@@ -108,8 +112,7 @@ pub fn restore(spec: &Spec, out: &Path, from: &Path) -> Result<RestoreSummary> {
         }
         let dir = cell.dir(out);
         if dir.exists() {
-            std::fs::remove_dir_all(&dir)
-                .with_context(|| format!("removing {}", dir.display()))?;
+            std::fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
         }
         write_json(&dir.join(CELL_FILE), &cell.settings(spec))?;
         write_json(&dir.join(TRAIN_FILE), train)?;
