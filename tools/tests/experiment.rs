@@ -690,6 +690,27 @@ fn done_cells_are_restored_from_a_committed_results_file() {
         &sub("longer"),
         &spec_text.replace("steps = 10", "steps = 11"),
     );
+    // A dataset collected again that differs (another machine) shows as two rows.
+    let mut other: Value = serde_json::from_str(&text(&committed)).unwrap();
+    other["cells"][1]["train"]["dataset"]["steps"] = serde_json::json!(1);
+    let other_file = tmp.path().join("other.json");
+    std::fs::write(&other_file, other.to_string()).unwrap();
+    let out_d = tmp.path().join("out-d");
+    let o = restore(&sp, &out_d, &other_file);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    run_ok(&[
+        "experiment",
+        "report",
+        sp.to_str().unwrap(),
+        "--out",
+        out_d.to_str().unwrap(),
+    ]);
+    let report = text(&out_d.join("report.md"));
+    assert!(report.contains("collected more than once"), "{report}");
+    assert!(report.contains("(cells nohist/s1)"), "{report}");
+    let report_a = text(&out_a.join("report.md"));
+    assert!(!report_a.contains("collected more than once"), "{report_a}");
+
     for from in [&committed, &legacy_file] {
         let out_c = tmp.path().join(format!(
             "out-c-{}",

@@ -5,6 +5,7 @@
 
 use super::results::{Group, Results};
 use super::stats::{IntervalMethod, Verdict};
+use crosta_models::data::DatasetStats;
 use crosta_ui::progress::fmt_secs;
 use std::fmt::Write;
 
@@ -196,24 +197,50 @@ fn datasets(s: &mut String, r: &Results) {
         s,
         "## Datasets\n\n| task | demo | episodes | steps | expert success | perturbed steps | episodes with recovery |\n|---|---|---|---|---|---|---|"
     );
-    let mut seen: Vec<(&str, &str)> = Vec::new();
+    // One row per distinct dataset. A setting collected again (a new machine, its output
+    // directory lost) should give the same data; where it did not, both rows are shown with
+    // the cells that trained on each.
+    let mut seen: Vec<(&str, &str, &DatasetStats, Vec<String>)> = Vec::new();
     for c in &r.cells {
         let Some(t) = &c.train else { continue };
-        if seen.contains(&(c.task.as_str(), c.demo.as_str())) {
-            continue;
+        let leaf = format!("{}/s{}", c.arch, c.seed);
+        match seen
+            .iter_mut()
+            .find(|(task, demo, d, _)| *task == c.task && *demo == c.demo && **d == t.dataset)
+        {
+            Some(row) => row.3.push(leaf),
+            None => seen.push((c.task.as_str(), c.demo.as_str(), &t.dataset, vec![leaf])),
         }
-        seen.push((c.task.as_str(), c.demo.as_str()));
-        let d = &t.dataset;
+    }
+    let mut differing = Vec::new();
+    for (task, demo, d, cells) in &seen {
+        let again = seen.iter().filter(|x| x.0 == *task && x.1 == *demo).count() > 1;
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {}% | {}% | {}% |",
-            c.task,
-            c.demo,
+            "| {} | {}{} | {} | {} | {}% | {}% | {}% |",
+            task,
+            demo,
+            if again {
+                format!(" (cells {})", cells.join(", "))
+            } else {
+                String::new()
+            },
             d.episodes,
             d.steps,
             pct(d.expert_success_rate),
             pct(d.perturbed_step_fraction),
             pct(d.recovery_episode_fraction)
+        );
+        if again && !differing.contains(&(task, demo)) {
+            differing.push((task, demo));
+        }
+    }
+    for (task, demo) in differing {
+        let _ = writeln!(
+            s,
+            "\n{task} / {demo} was collected more than once with the same settings and the \
+             datasets differ (collected on another machine?); the rows say which cells trained \
+             on which."
         );
     }
     s.push('\n');
