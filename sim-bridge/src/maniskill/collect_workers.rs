@@ -59,7 +59,7 @@ impl RemoteExpertEnv {
 
     /// Replaces the worker by a fresh one (after an episode failed in it).
     pub fn restart(&mut self) -> Result<()> {
-        let mut fresh = Self::start_many(&self.cfg, 1)?;
+        let mut fresh = super::worker::retry_start(|| Self::start_many(&self.cfg, 1))?;
         *self = fresh.pop().expect("one started");
         Ok(())
     }

@@ -207,9 +207,11 @@ impl WorkerPool {
     /// Replaces worker `k` by a fresh one (after it died or failed a whole command).
     fn restart(&mut self, k: usize, why: &str) -> Result<()> {
         eprintln!("\n{why}\nrestarting ManiSkill worker {k}");
-        self.workers[k] = Worker::start(&self.cfg, self.blocks[k].1).map_err(|e| {
-            SimError::External(format!("restarting a ManiSkill worker after: {why}: {e}"))
-        })?;
+        let (cfg, count) = (&self.cfg, self.blocks[k].1);
+        self.workers[k] =
+            super::worker::retry_start(|| Worker::start(cfg, count)).map_err(|e| {
+                SimError::External(format!("restarting a ManiSkill worker after: {why}: {e}"))
+            })?;
         if let Some(t) = self.timeout {
             self.workers[k].set_timeout(t);
         }

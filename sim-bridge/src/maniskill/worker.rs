@@ -9,6 +9,9 @@
 //! read by a thread of their own and waited for with a deadline ([`Worker::timeout`], default
 //! [`DEFAULT_TIMEOUT_S`], env var `CROSTA_WORKER_TIMEOUT_S`): a worker that neither answers nor
 //! dies (Python stuck) is killed and reported like a dead one, so crosta never hangs on it.
+//! The deadline counts only time in which both could run: while the worker is stopped
+//! (SIGSTOP, `T` in `/proc`) or this process was suspended (a wait slice that took far longer
+//! than asked), the clock stands still — pausing a study to take a benchmark must not kill it.
 
 use super::env::{build_spec, Layout};
 use super::python::{BRIDGE_SRC, EXPERT_SRC, TASK_EXPERTS};
@@ -22,7 +25,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Source of the worker's main loop.
 const WORKER_SRC: &str = include_str!("../../python/maniskill_worker.py");
@@ -280,7 +283,9 @@ impl Worker {
     /// Reads one reply; a header with `error` is [`CallError::Raised`]. A worker that has not
     /// answered within its deadline is killed and reported as [`CallError::Died`].
     pub fn recv(&mut self) -> std::result::Result<Reply, CallError> {
-        let (h, blob) = match self.replies.recv_timeout(self.timeout) {
+        let pid = self.child.id();
+        let waited = recv_charged(&self.replies, self.timeout, &mut || process_stopped(pid));
+        let (h, blob) = match waited {
             Ok(Some(frame)) => frame,
             Ok(None) | Err(RecvTimeoutError::Disconnected) => return Err(self.died(None)),
             Err(RecvTimeoutError::Timeout) => return Err(self.died(Some(self.timeout))),
@@ -330,6 +335,73 @@ impl Worker {
         }
         CallError::Died(msg)
     }
+}
+
+/// Starts made by [`retry_start`] before it gives up.
+pub const START_ATTEMPTS: usize = 3;
+
+/// Runs `start` (a worker's replacement) until it succeeds, at most [`START_ATTEMPTS`] times,
+/// so one failed start on a loaded machine does not end a long collection.
+pub fn retry_start<T>(mut start: impl FnMut() -> Result<T>) -> Result<T> {
+    let mut last = None;
+    for attempt in 1..=START_ATTEMPTS {
+        match start() {
+            Ok(v) => return Ok(v),
+            Err(e) => {
+                if attempt < START_ATTEMPTS {
+                    eprintln!("starting a replacement ManiSkill worker failed (attempt {attempt} of {START_ATTEMPTS}), trying again: {e}");
+                }
+                last = Some(e);
+            }
+        }
+    }
+    Err(last.expect("at least one attempt"))
+}
+
+/// How long one wait for a reply sleeps before it checks the clock again.
+const WAIT_SLICE: Duration = Duration::from_millis(250);
+
+/// A wait slice that took this many times [`WAIT_SLICE`] means this process was suspended.
+const SUSPENDED_FACTOR: u32 = 8;
+
+/// Receives from `rx`, timing out after `timeout` of *charged* waiting: a slice counts only when
+/// this process was not suspended during it (it took about as long as asked) and `stopped()`
+/// (the worker is stopped) is false after it.
+fn recv_charged<T>(
+    rx: &Receiver<T>,
+    timeout: Duration,
+    stopped: &mut dyn FnMut() -> bool,
+) -> std::result::Result<T, RecvTimeoutError> {
+    let mut charged = Duration::ZERO;
+    loop {
+        let slice = WAIT_SLICE
+            .min(timeout.saturating_sub(charged))
+            .max(Duration::from_millis(1));
+        let started = Instant::now();
+        match rx.recv_timeout(slice) {
+            Err(RecvTimeoutError::Timeout) => {}
+            other => return other,
+        }
+        let took = started.elapsed();
+        if took > slice * SUSPENDED_FACTOR || stopped() {
+            continue;
+        }
+        charged += took;
+        if charged >= timeout {
+            return Err(RecvTimeoutError::Timeout);
+        }
+    }
+}
+
+/// True when process `pid` is stopped (state `T` or `t` in `/proc/<pid>/stat`).
+fn process_stopped(pid: u32) -> bool {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return false;
+    };
+    // The state follows the command name, which is in parentheses and may hold spaces.
+    stat.rsplit_once(')')
+        .and_then(|(_, rest)| rest.split_whitespace().next())
+        .is_some_and(|state| state == "T" || state == "t")
 }
 
 /// The reply thread: reads length-prefixed messages from the worker's stdout into `tx` until
@@ -397,4 +469,53 @@ fn source_dir() -> Result<PathBuf> {
         std::fs::rename(&tmp, &path).map_err(|e| io(&path, e))?;
     }
     Ok(dir)
+}
+
+#[cfg(test)]
+mod deadline_tests {
+    use super::*;
+
+    #[test]
+    fn a_stopped_worker_is_not_charged_and_a_silent_one_times_out() {
+        let (tx, rx) = mpsc::channel::<u8>();
+        let t = Duration::from_millis(300);
+        // Silent, running: times out after about `t`.
+        let started = Instant::now();
+        assert_eq!(
+            recv_charged(&rx, t, &mut || false),
+            Err(RecvTimeoutError::Timeout)
+        );
+        assert!(started.elapsed() >= t);
+        // Stopped for a while (longer than the deadline), then it answers: no timeout.
+        let stop_until = Instant::now() + Duration::from_millis(900);
+        let sender = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(1000));
+            tx.send(7).unwrap();
+        });
+        let got = recv_charged(&rx, t, &mut || Instant::now() < stop_until);
+        // Between the end of the stop (900 ms) and the answer (1000 ms) less than `t` passes.
+        assert_eq!(got, Ok(7));
+        sender.join().unwrap();
+    }
+
+    #[test]
+    fn process_states_are_read_from_proc() {
+        let mut child = Command::new("sleep").arg("30").spawn().unwrap();
+        let pid = child.id();
+        assert!(!process_stopped(pid));
+        let signal = |sig: &str| {
+            Command::new("kill")
+                .args([sig, &pid.to_string()])
+                .status()
+                .unwrap();
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        signal("-STOP");
+        assert!(process_stopped(pid));
+        signal("-CONT");
+        assert!(!process_stopped(pid));
+        let _ = child.kill();
+        let _ = child.wait();
+        assert!(!process_stopped(u32::MAX));
+    }
 }
