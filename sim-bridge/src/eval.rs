@@ -11,7 +11,7 @@ use crate::env::FailureKind;
 use crate::masking::MaskSchedule;
 use crate::policy_runner::{BridgeError, BridgeResult, PolicyRunner};
 use crate::registry::{EnvOptions, SimBackend};
-use crate::vec_env::VecEnv;
+use crate::vec_env::{Schedule, VecEnv};
 use crosta_models::{Policy, StepMode};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -62,6 +62,9 @@ pub struct EvalOptions {
     pub workers: Option<usize>,
     /// Where the physics runs (`gpu`: ManiSkill's batched GPU simulation, one process).
     pub sim_backend: SimBackend,
+    /// Which env slot runs which episode (`Fixed`, the default: episode j on slot j mod
+    /// `num_envs`; `Dynamic`: the next episode to a free slot, see [`Schedule`]).
+    pub schedule: Schedule,
 }
 
 impl Default for EvalOptions {
@@ -78,6 +81,7 @@ impl Default for EvalOptions {
             int8_weights: false,
             workers: None,
             sim_backend: SimBackend::Cpu,
+            schedule: Schedule::Fixed,
         }
     }
 }
@@ -135,6 +139,10 @@ pub struct EvalReport {
     pub mask_exteroceptive: bool,
     /// History used at inference.
     pub history: usize,
+    /// The episode schedule (absent in reports of the default `fixed` one, and in reports
+    /// written before the field existed).
+    #[serde(default, skip_serializing_if = "Schedule::is_fixed")]
+    pub schedule: Schedule,
     /// Every episode, by seed.
     pub per_episode: Vec<EvalEpisode>,
 }
@@ -230,7 +238,7 @@ pub fn evaluate(policy: &dyn Policy, env_id: &str, opts: &EvalOptions) -> Bridge
             .with_bf16_weights(opts.bf16_weights)
             .with_int8_weights(opts.int8_weights);
         let t0 = Instant::now();
-        let stats = venv.evaluate(&mut runner, opts.episodes)?;
+        let stats = venv.evaluate_with(&mut runner, opts.episodes, opts.schedule)?;
         total_secs += t0.elapsed().as_secs_f64();
         if let Some(e) = runner.take_error() {
             return Err(e);
@@ -276,6 +284,7 @@ pub fn evaluate(policy: &dyn Policy, env_id: &str, opts: &EvalOptions) -> Bridge
         step_mode: step_mode_name(opts.step_mode).to_string(),
         mask_exteroceptive: opts.mask_exteroceptive,
         history,
+        schedule: opts.schedule,
         per_episode,
     })
 }
@@ -336,6 +345,7 @@ mod tests {
             int8_weights: false,
             workers: None,
             sim_backend: SimBackend::Cpu,
+            schedule: Schedule::Fixed,
         };
         let r = evaluate(p.as_ref(), "planar-peg", &opts).unwrap();
         assert_eq!(r.episodes, 6);

@@ -45,7 +45,7 @@ pub use registry::{
     EnvOptions, SimBackend, Simulator, TaskInfo,
 };
 pub use tasks::TaskKind;
-pub use vec_env::{BatchObs, BatchPolicy, BatchStep, EpisodeStats, EvalStats, VecEnv};
+pub use vec_env::{BatchObs, BatchPolicy, BatchStep, EpisodeStats, EvalStats, Schedule, VecEnv};
 
 #[cfg(test)]
 mod suite_tests;

@@ -8,6 +8,7 @@ use crate::env::{Env, FailureKind, Frames, Observation, WorldView};
 use crate::error::{Result, SimError};
 use crate::registry::{make_batch, EnvOptions};
 use crosta_core::EnvSpec;
+use serde::{Deserialize, Serialize};
 
 /// Observations of the whole batch, row-major `[B, dim]`.
 #[derive(Clone, Debug, PartialEq)]
@@ -79,6 +80,50 @@ pub struct BatchStep {
     pub finished: Vec<EpisodeStats>,
 }
 
+/// Which env slot runs which episode in [`VecEnv::evaluate_with`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Schedule {
+    /// Episode j runs on slot j mod B (slot i runs `base + k·B + i`, k = 0, 1, …, a fixed
+    /// quota each). The default, and every result recorded before `Dynamic` existed.
+    #[default]
+    Fixed,
+    /// The next episode goes to a slot that is free: slot i starts on episode i and, whenever
+    /// it starts an episode, claims the lowest unclaimed episode as its following one (slots
+    /// starting in the same step claim in slot order). A slot that runs short episodes runs
+    /// more of them, so the batch stays full until the end. Deterministic for a given B (and
+    /// the same for any worker count), but not the same episodes-on-slots as `Fixed`: a
+    /// ManiSkill episode depends on what its env simulated before (docs/maniskill.md §10), so
+    /// its outcomes differ from `Fixed`'s; opt-in (`crosta eval --schedule dynamic`).
+    Dynamic,
+}
+
+impl Schedule {
+    /// `fixed` / `dynamic`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Schedule::Fixed => "fixed",
+            Schedule::Dynamic => "dynamic",
+        }
+    }
+
+    /// Parses `fixed` / `dynamic`.
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "fixed" => Ok(Schedule::Fixed),
+            "dynamic" => Ok(Schedule::Dynamic),
+            _ => Err(SimError::InvalidOption(format!(
+                "schedule '{s}': expected 'fixed' or 'dynamic'"
+            ))),
+        }
+    }
+
+    /// True for the default (`Fixed`; serde's `skip_serializing_if`).
+    pub fn is_fixed(&self) -> bool {
+        *self == Schedule::Fixed
+    }
+}
+
 /// Result of [`VecEnv::evaluate`].
 #[derive(Clone, Debug)]
 pub struct EvalStats {
@@ -102,6 +147,8 @@ pub struct VecEnv {
     spec: EnvSpec,
     base_seed: u64,
     episode: Vec<u64>,
+    /// Reset seed of each env's current episode.
+    seed: Vec<u64>,
     obs: Vec<Observation>,
     start: Vec<bool>,
     len: Vec<usize>,
@@ -125,6 +172,7 @@ impl VecEnv {
             spec,
             base_seed,
             episode: vec![0; n],
+            seed: vec![0; n],
             obs: vec![],
             start: vec![true; n],
             len: vec![0; n],
@@ -179,6 +227,7 @@ impl VecEnv {
         let n = self.envs.len();
         let seeds: Vec<u64> = (0..n).map(|i| self.seed_for(i, 0)).collect();
         self.obs = self.envs.reset_all(&seeds);
+        self.seed = seeds;
         self.episode = vec![0; n];
         self.start = vec![true; n];
         self.len = vec![0; n];
@@ -216,6 +265,20 @@ impl VecEnv {
     }
 
     fn step_masked(&mut self, actions: &[f32], active: Option<&[bool]>) -> Result<BatchStep> {
+        let next_seeds: Vec<u64> = (0..self.envs.len())
+            .map(|i| self.seed_for(i, self.episode[i] + 1))
+            .collect();
+        self.step_seeded(actions, active, &next_seeds)
+    }
+
+    /// Steps the envs where `active` (all when None); an env whose episode ends is reset with
+    /// `next_seeds[i]`.
+    fn step_seeded(
+        &mut self,
+        actions: &[f32],
+        active: Option<&[bool]>,
+        next_seeds: &[u64],
+    ) -> Result<BatchStep> {
         let (n, a) = (self.envs.len(), self.spec.action_dim);
         if actions.len() != n * a {
             return Err(SimError::BatchSize {
@@ -241,10 +304,7 @@ impl VecEnv {
         };
         let all = vec![true; n];
         let active = active.unwrap_or(&all);
-        let next_seeds: Vec<u64> = (0..n)
-            .map(|i| self.seed_for(i, self.episode[i] + 1))
-            .collect();
-        let stepped = self.envs.step_all(actions, active, &next_seeds)?;
+        let stepped = self.envs.step_all(actions, active, next_seeds)?;
         for (i, st) in stepped.into_iter().enumerate() {
             let Some(st) = st else {
                 self.start[i] = false;
@@ -263,7 +323,7 @@ impl VecEnv {
                 Some(next) => {
                     out.finished.push(EpisodeStats {
                         env: i,
-                        seed: self.seed_for(i, self.episode[i]),
+                        seed: self.seed[i],
                         len: self.len[i],
                         ret: self.ret[i],
                         success: r.success,
@@ -272,6 +332,7 @@ impl VecEnv {
                         error: st.error,
                     });
                     self.episode[i] += 1;
+                    self.seed[i] = next_seeds[i];
                     self.obs[i] = next;
                     self.start[i] = true;
                     self.len[i] = 0;
@@ -288,8 +349,29 @@ impl VecEnv {
     }
 
     /// Reset, then run `policy` (one call per step for the whole batch) until exactly the
-    /// episodes with seeds `base_seed .. base_seed + episodes` are done.
+    /// episodes with seeds `base_seed .. base_seed + episodes` are done ([`Schedule::Fixed`]).
     pub fn evaluate(&mut self, policy: &mut dyn BatchPolicy, episodes: usize) -> Result<EvalStats> {
+        self.evaluate_with(policy, episodes, Schedule::Fixed)
+    }
+
+    /// [`VecEnv::evaluate`] with the episodes placed on env slots by `schedule`.
+    pub fn evaluate_with(
+        &mut self,
+        policy: &mut dyn BatchPolicy,
+        episodes: usize,
+        schedule: Schedule,
+    ) -> Result<EvalStats> {
+        match schedule {
+            Schedule::Fixed => self.evaluate_fixed(policy, episodes),
+            Schedule::Dynamic => self.evaluate_dynamic(policy, episodes),
+        }
+    }
+
+    fn evaluate_fixed(
+        &mut self,
+        policy: &mut dyn BatchPolicy,
+        episodes: usize,
+    ) -> Result<EvalStats> {
         let n = self.envs.len() as u64;
         let quota: Vec<u64> = (0..n).map(|i| (episodes as u64 + n - 1 - i) / n).collect();
         let mut obs = self.reset();
@@ -307,5 +389,189 @@ impl VecEnv {
         }
         stats.sort_by_key(|e| e.seed);
         Ok(EvalStats { episodes: stats })
+    }
+
+    /// [`Schedule::Dynamic`]: `current[i]` / `claimed[i]` are the episode indices slot i runs
+    /// now and next (None: none left for it).
+    fn evaluate_dynamic(
+        &mut self,
+        policy: &mut dyn BatchPolicy,
+        episodes: usize,
+    ) -> Result<EvalStats> {
+        let n = self.envs.len();
+        let total = episodes as u64;
+        let mut obs = self.reset();
+        let mut unclaimed = 0u64;
+        let mut claim = || {
+            (unclaimed < total).then(|| {
+                unclaimed += 1;
+                unclaimed - 1
+            })
+        };
+        // Slot i starts on episode i (the reset gave it seed base + i), then claims one more.
+        let mut current: Vec<Option<u64>> = (0..n).map(|_| claim()).collect();
+        let mut claimed: Vec<Option<u64>> =
+            current.iter().map(|c| c.and_then(|_| claim())).collect();
+        let mut stats = Vec::with_capacity(episodes);
+        while stats.len() < episodes {
+            let active: Vec<bool> = current.iter().map(|c| c.is_some()).collect();
+            // A slot with nothing claimed is reset with a seed past the range (unused; the
+            // fixed schedule does the same), so its env's history stays deterministic.
+            let next_seeds: Vec<u64> = (0..n)
+                .map(|i| {
+                    let k = claimed[i].unwrap_or(total + i as u64);
+                    self.base_seed.wrapping_add(k)
+                })
+                .collect();
+            let actions = policy.act(&obs);
+            let r = self.step_seeded(&actions, Some(&active), &next_seeds)?;
+            // `finished` is in slot order, so slots starting together claim in slot order.
+            for f in r.finished {
+                let i = f.env;
+                current[i] = claimed[i].take();
+                if current[i].is_some() {
+                    claimed[i] = claim();
+                }
+                stats.push(f);
+            }
+            obs = r.obs;
+        }
+        stats.sort_by_key(|e| e.seed);
+        Ok(EvalStats { episodes: stats })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::StepResult;
+    use crate::registry::make_env;
+
+    /// planar-peg whose episode with seed s ends after `1 + s % 7` steps: uneven lengths.
+    struct Short {
+        inner: Box<dyn Env>,
+        left: usize,
+    }
+
+    impl Env for Short {
+        fn spec(&self) -> &EnvSpec {
+            self.inner.spec()
+        }
+        fn reset(&mut self, seed: u64) -> Observation {
+            self.left = 1 + (seed % 7) as usize;
+            self.inner.reset(seed)
+        }
+        fn step(&mut self, action: &[f32]) -> Result<StepResult> {
+            let mut r = self.inner.step(action)?;
+            self.left -= 1;
+            r.terminated = self.left == 0;
+            r.truncated = false;
+            Ok(r)
+        }
+    }
+
+    fn short_envs(n: usize, base: u64) -> VecEnv {
+        let envs = (0..n)
+            .map(|_| {
+                Box::new(Short {
+                    inner: make_env("planar-peg", &EnvOptions::default()).unwrap(),
+                    left: 0,
+                }) as Box<dyn Env>
+            })
+            .collect();
+        VecEnv::new(envs, base).unwrap()
+    }
+
+    /// The dynamic rule written out directly: (episode → slot) and the batch steps taken.
+    fn dynamic_oracle(lens: &[usize], n: usize) -> (Vec<usize>, usize) {
+        let e = lens.len();
+        let mut slot_of = vec![usize::MAX; e];
+        let mut next = 0;
+        let take = |next: &mut usize| {
+            if *next < e {
+                *next += 1;
+                Some(*next - 1)
+            } else {
+                None
+            }
+        };
+        let mut cur: Vec<Option<usize>> = (0..n).map(|_| take(&mut next)).collect();
+        let mut claimed: Vec<Option<usize>> = cur
+            .iter()
+            .map(|c| c.and_then(|_| take(&mut next)))
+            .collect();
+        let mut left: Vec<usize> = cur.iter().map(|c| c.map_or(0, |j| lens[j])).collect();
+        let mut steps = 0;
+        while cur.iter().any(|c| c.is_some()) {
+            steps += 1;
+            for i in 0..n {
+                let Some(j) = cur[i] else { continue };
+                left[i] -= 1;
+                if left[i] == 0 {
+                    slot_of[j] = i;
+                    cur[i] = claimed[i].take();
+                    if let Some(k) = cur[i] {
+                        left[i] = lens[k];
+                        claimed[i] = take(&mut next);
+                    }
+                }
+            }
+        }
+        (slot_of, steps)
+    }
+
+    #[test]
+    fn dynamic_schedule_runs_every_seed_once_on_the_slot_the_rule_gives() {
+        let (n, base) = (4, 1000u64);
+        for episodes in [1usize, 3, 4, 5, 17, 40] {
+            let lens: Vec<usize> = (0..episodes as u64)
+                .map(|j| 1 + ((base + j) % 7) as usize)
+                .collect();
+            let (slot_of, oracle_steps) = dynamic_oracle(&lens, n);
+            let mut calls = 0;
+            let mut policy = |o: &BatchObs| {
+                calls += 1;
+                vec![0.1; o.batch * 4]
+            };
+            let mut v = short_envs(n, base);
+            let stats = v
+                .evaluate_with(&mut policy, episodes, Schedule::Dynamic)
+                .unwrap();
+            let seeds: Vec<u64> = stats.episodes.iter().map(|e| e.seed).collect();
+            assert_eq!(seeds, (base..base + episodes as u64).collect::<Vec<_>>());
+            for (j, e) in stats.episodes.iter().enumerate() {
+                assert_eq!(e.len, lens[j], "episode {j}");
+                assert_eq!(e.env, slot_of[j], "episode {j} ran on another slot");
+            }
+            assert_eq!(calls, oracle_steps, "{episodes} episodes");
+            // The fixed schedule runs the same seeds, episode j on slot j mod n.
+            let mut policy = |o: &BatchObs| vec![0.1; o.batch * 4];
+            let fixed = short_envs(n, base).evaluate(&mut policy, episodes).unwrap();
+            let fixed_seeds: Vec<u64> = fixed.episodes.iter().map(|e| e.seed).collect();
+            assert_eq!(fixed_seeds, seeds);
+            assert!(fixed
+                .episodes
+                .iter()
+                .all(|e| e.env as u64 == (e.seed - base) % n as u64));
+        }
+        // Every 4th episode long: the fixed schedule puts them all on slot 0 (10 × 7 steps);
+        // the dynamic one spreads them. (Not a theorem for every pattern: the one-ahead claim
+        // can lose a few steps to the fixed quota, e.g. 44 vs 42 on lengths 1 + s mod 7.)
+        let lens: Vec<usize> = (0..40).map(|j| if j % 4 == 0 { 7 } else { 1 }).collect();
+        let fixed_steps = (0..n)
+            .map(|i| lens.iter().skip(i).step_by(n).sum::<usize>())
+            .max()
+            .unwrap();
+        assert!(dynamic_oracle(&lens, n).1 < fixed_steps);
+    }
+
+    #[test]
+    fn schedules_parse_and_name() {
+        for s in [Schedule::Fixed, Schedule::Dynamic] {
+            assert_eq!(Schedule::parse(s.name()).unwrap(), s);
+        }
+        let e = Schedule::parse("greedy").unwrap_err().to_string();
+        assert!(e.contains("'fixed' or 'dynamic'"), "{e}");
+        assert!(Schedule::default().is_fixed());
     }
 }

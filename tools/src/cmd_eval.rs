@@ -47,6 +47,12 @@ pub struct Args {
     /// batched GPU simulation, all --num-envs envs in one process; needs CUDA).
     #[arg(long, default_value = "cpu", value_name = "cpu|gpu")]
     sim_backend: String,
+    /// Which env slot runs which episode: fixed (episode j on slot j mod --num-envs, the
+    /// default and every result recorded so far) or dynamic (the next episode to a free slot:
+    /// the batch stays full, so worker processes stay busy; other episodes-on-slots, hence on
+    /// ManiSkill other outcomes than fixed, the same for any --workers).
+    #[arg(long, default_value = "fixed", value_name = "fixed|dynamic")]
+    schedule: String,
     /// Transformer step mode: exact (window recompute) or cached (incremental).
     #[arg(long, default_value = "exact", value_name = "MODE")]
     step_mode: String,
@@ -105,6 +111,7 @@ pub fn run(a: Args) -> Result<()> {
         int8_weights: a.int8,
         workers: a.workers,
         sim_backend: crosta_sim::registry::SimBackend::parse(&a.sim_backend)?,
+        schedule: crosta_sim::Schedule::parse(&a.schedule).context("--schedule")?,
     };
     let r = evaluate(policy.as_ref(), &a.env, &opts)
         .with_context(|| format!("evaluating {} on {}", a.ckpt.display(), a.env))?;
@@ -123,6 +130,9 @@ pub fn run(a: Args) -> Result<()> {
         },
         if r.mask_exteroceptive { "on" } else { "off" }
     );
+    if !r.schedule.is_fixed() {
+        println!("episode schedule {}", r.schedule.name());
+    }
     println!("{:<10}{:>10}{:>10}", "seed", "episodes", "success");
     for (s, rate) in &r.per_seed {
         let n = r.per_episode.iter().filter(|e| e.eval_seed == *s).count();

@@ -276,3 +276,49 @@ fn maniskill_collection_worker_killed_mid_episode_is_restarted_and_the_episode_r
     );
     assert_eq!(redone.extero, clean.extero);
 }
+
+#[test]
+fn maniskill_dynamic_schedule_is_the_same_for_any_worker_count() {
+    if !venv_or_skip("maniskill_dynamic_schedule_is_the_same_for_any_worker_count") {
+        return;
+    }
+    // 3 slots, 7 episodes of 5 steps per evaluation, two evaluations on the same envs (as
+    // `eval::evaluate` does for several seeds): in-process, 1 and 2 workers see the same
+    // observations and report the same episodes on the same slots.
+    use crate::vec_env::{BatchObs, Schedule};
+    let id = "maniskill:StackCube-v1";
+    let run = |workers: usize| {
+        let mut v = VecEnv::make(id, &opts(workers, 5), 3, 100).unwrap();
+        let (mut seen, mut episodes) = (vec![], vec![]);
+        for base in [100u64, 200] {
+            v.set_base_seed(base);
+            let mut rng = SplitMix64::new(base);
+            let a_dim = v.spec().action_dim;
+            let mut policy = |o: &BatchObs| {
+                seen.push([o.proprio.clone(), o.extero.clone()].concat());
+                (0..o.batch * a_dim)
+                    .map(|_| rng.range(-1.0, 1.0))
+                    .collect::<Vec<f32>>()
+            };
+            let stats = v.evaluate_with(&mut policy, 7, Schedule::Dynamic).unwrap();
+            episodes.extend(
+                stats
+                    .episodes
+                    .iter()
+                    .map(|e| (e.env, e.seed, e.len, e.success, e.error.clone())),
+            );
+        }
+        (seen, episodes)
+    };
+    let (obs0, ep0) = run(0);
+    assert_eq!(ep0.len(), 14);
+    assert!(ep0.iter().all(|e| e.4.is_none()), "{ep0:?}");
+    for w in [1, 2] {
+        let (obs, ep) = run(w);
+        assert_eq!(ep, ep0, "{w} workers: other episodes");
+        assert_eq!(obs.len(), obs0.len());
+        for (t, (x, y)) in obs.iter().zip(&obs0).enumerate() {
+            assert_eq!(x, y, "{w} workers, policy call {t}: other observations");
+        }
+    }
+}
