@@ -90,6 +90,7 @@ pub fn run(a: Args) -> Result<()> {
         bail!("--episodes and --num-envs: expected at least 1");
     }
     let step_mode = parse_step_mode(&a.step_mode).context("--step-mode")?;
+    let schedule = crosta_sim::Schedule::parse(&a.schedule).context("--schedule")?;
     if a.bf16 && step_mode != crosta_models::StepMode::Cached {
         anyhow::bail!("--bf16 applies to cached steps only; add --step-mode cached");
     }
@@ -111,7 +112,7 @@ pub fn run(a: Args) -> Result<()> {
         int8_weights: a.int8,
         workers: a.workers,
         sim_backend: crosta_sim::registry::SimBackend::parse(&a.sim_backend)?,
-        schedule: crosta_sim::Schedule::parse(&a.schedule).context("--schedule")?,
+        schedule,
     };
     let r = evaluate(policy.as_ref(), &a.env, &opts)
         .with_context(|| format!("evaluating {} on {}", a.ckpt.display(), a.env))?;

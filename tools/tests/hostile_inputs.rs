@@ -1333,6 +1333,7 @@ fn hostile_inputs_cli() {
         ("--episodes", "1000000000000"),
         ("--max-steps", "1000000000000"),
         ("--history", "1000000000"),
+        ("--schedule", "greedy"),
     ] {
         let ckpt = f.run.join("best.safetensors");
         check(

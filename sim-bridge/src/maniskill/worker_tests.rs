@@ -27,8 +27,11 @@ fn opts(workers: usize, max_steps: usize) -> EnvOptions {
     }
 }
 
+/// Every batch observation of a rollout, and its finished episodes as (env, seed, length).
+type Trace = (Vec<Vec<f32>>, Vec<(usize, u64, usize)>);
+
 /// Steps `v` `steps` times with seeded random actions: every observation and finished episode.
-fn rollout(v: &mut VecEnv, steps: usize) -> (Vec<Vec<f32>>, Vec<(usize, u64, usize)>) {
+fn rollout(v: &mut VecEnv, steps: usize) -> Trace {
     let mut rng = SplitMix64::new(5);
     let n = v.len() * v.spec().action_dim;
     let first = v.reset();
