@@ -1,6 +1,6 @@
 //! `crosta bench gemm`: the GEMMs of one cached policy step alone, on the step's real shapes,
 //! in f32, bf16 and int8 weights, as GFLOP/s and as a fraction of this machine's measured
-//! AVX2 FMA peak (`crosta_core::cpu::peak`).
+//! FMA peak on the active vector path (AVX-512 or AVX2, `crosta_core::cpu::peak`).
 //!
 //! Shapes (sta decoder, state observations as `bench policy`: M = 8 joint tokens, N = 1 +
 //! `n_extero_tokens` state tokens, per env): per layer `qkv` (B·M × d → 3d), `o` (d → d,
@@ -14,7 +14,7 @@
 //! processes share the cores).
 
 use anyhow::{bail, Result};
-use crosta_core::cpu::peak::{avx2_fma_gflops, avx2_fma_gflops_per_cpu_second};
+use crosta_core::cpu::peak::{active_fma_gflops, active_fma_gflops_per_cpu_second};
 use crosta_core::ops::step_linear::{Epilogue, PackedLinear, WeightFormat};
 use crosta_core::rng::{normal_tensor, Rng};
 use crosta_models::{Arch, ModelConfig};
@@ -188,14 +188,15 @@ pub fn run(args: Args) -> Result<()> {
         .map(|s| parse_format(s))
         .collect::<Result<_>>()?;
     let threads = crosta_core::threads::num_threads();
-    let peak = avx2_fma_gflops(threads, 0.5);
+    let peak = active_fma_gflops(threads, 0.5);
     // One core's FMA peak per second of CPU time it got: on a shared machine wall time
     // counts the time other processes hold the core, CPU time does not.
-    let core_peak = avx2_fma_gflops_per_cpu_second(0.5);
+    let core_peak = active_fma_gflops_per_cpu_second(0.5);
     println!(
-        "CPU {} · crosta ISA path {} · {threads} threads · AVX2 FMA peak {} ({} per core per CPU-second)",
+        "CPU {} · crosta ISA path {} · {threads} threads · {} FMA peak {} ({} per core per CPU-second)",
         crate::experiment::machine::cpu_model(),
         crosta_core::cpu::isa_name(),
+        crosta_core::cpu::vector_isa().name().to_uppercase(),
         peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s")),
         core_peak.map_or("n/a".into(), |p| format!("{p:.1} GFLOP/s"))
     );
