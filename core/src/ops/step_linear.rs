@@ -482,14 +482,29 @@ impl PackedLinear {
         for k0 in (0..k).step_by(KC) {
             let kc = KC.min(k - k0);
             let acc = (accumulate && !fused_acc) || k0 > 0;
+            let xa = x.0.add(i0 * lda + k0);
             for pnl in g0..g1 {
                 let c0 = pnl * NR;
-                let (xa, ya, off) = (
-                    x.0.add(i0 * lda + k0),
-                    y.0.add(i0 * ldy + c0),
-                    pnl * k * NR + k0 * NR,
-                );
+                let (ya, off) = (y.0.add(i0 * ldy + c0), pnl * k * NR + k0 * NR);
                 match &self.w {
+                    #[cfg(target_arch = "x86_64")]
+                    Panels::F32(p) if isa == Isa::Avx512 && generic512() => {
+                        crate::cpu::avx512::panel(
+                            crate::cpu::avx512::F32,
+                            xa,
+                            lda,
+                            mc,
+                            kc,
+                            p.panels().as_ptr().add(off),
+                            NR,
+                            NR,
+                            NR.min(n - c0),
+                            ya,
+                            ldy,
+                            acc,
+                            true,
+                        )
+                    }
                     Panels::F32(p) => panel_gemm(
                         isa,
                         xa,
@@ -519,6 +534,26 @@ impl PackedLinear {
                                     widen_int8(&q[off..off + kc * NR], &scales[c0..c0 + NR], dst)
                                 }
                                 _ => unreachable!(),
+                            }
+                            #[cfg(target_arch = "x86_64")]
+                            if isa == Isa::Avx512 && generic512() {
+                                // The widened slice is in L1: no prefetch.
+                                crate::cpu::avx512::panel(
+                                    crate::cpu::avx512::F32,
+                                    xa,
+                                    lda,
+                                    mc,
+                                    kc,
+                                    buf.as_ptr(),
+                                    NR,
+                                    NR,
+                                    NR.min(n - c0),
+                                    ya,
+                                    ldy,
+                                    acc,
+                                    false,
+                                );
+                                return;
                             }
                             panel_gemm(
                                 isa,
@@ -653,6 +688,15 @@ fn epilogue_row(row: &mut [f32], bias: &[f32], old: &[f32], act: Epilogue) {
 }
 }
 
+/// A/B switch for timings, read once: `CROSTA_F32_PANEL=packed` sends the f32 (and widened
+/// bf16 / int8) step-linear panels on AVX-512 to the packed GEMM's `R × 32` kernel without
+/// weight prefetch, the path before session 11, instead of the generic
+/// [`crate::cpu::avx512`] kernel.
+fn generic512() -> bool {
+    static G: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *G.get_or_init(|| std::env::var("CROSTA_F32_PANEL").as_deref() != Ok("packed"))
+}
+
 /// Row stride of the padded input copy: `k` rounded up to 16 floats plus 16 (a line), so
 /// consecutive rows start in different cache sets.
 fn padded_stride(k: usize) -> usize {
@@ -731,24 +775,21 @@ unsafe fn bf16_panel_gemm(
     }
     #[cfg(target_arch = "x86_64")]
     if isa.vector() == Isa::Avx512 {
-        let blocks = m.div_ceil(12);
-        let rb = m.div_ceil(blocks.max(1));
-        let mut i = 0;
-        while i < m {
-            let r = rb.min(m - i);
-            bf16x86::panel(
-                r,
-                a.add(i * lda),
-                lda,
-                k,
-                b,
-                ncols,
-                c.add(i * ldc),
-                ldc,
-                acc,
-            );
-            i += r;
-        }
+        crate::cpu::avx512::panel(
+            crate::cpu::avx512::Bf16,
+            a,
+            lda,
+            m,
+            k,
+            b,
+            NR,
+            NR,
+            ncols,
+            c,
+            ldc,
+            acc,
+            true,
+        );
         return;
     }
     let _ = isa;
@@ -765,8 +806,9 @@ unsafe fn bf16_panel_gemm(
 }
 
 /// `c[..m, ..ncols] (+)= a[..m, ..k] · (q · diag(scales))` for one int8 panel slice `q`
-/// (`k × NR`, row stride NR; `scales` the NR column scales), products in f32. AVX2 + FMA
-/// kernel on AVX2 and AVX-512 machines (`crate::cpu::avx2`), portable loop otherwise.
+/// (`k × NR`, row stride NR; `scales` the NR column scales), products in f32: the generic
+/// microkernel of the active vector path (`crate::cpu::avx512` / `crate::cpu::avx2`),
+/// portable loop otherwise.
 ///
 /// # Safety
 /// Pointers cover the described ranges.
@@ -785,7 +827,13 @@ unsafe fn int8_panel_gemm(
     acc: bool,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if isa.vector() >= Isa::Avx2 {
+    if isa.vector() == Isa::Avx512 {
+        let w = crate::cpu::avx512::I8 { scales };
+        crate::cpu::avx512::panel(w, a, lda, m, k, q, NR, NR, ncols, c, ldc, acc, true);
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if isa.vector() == Isa::Avx2 {
         let w = crate::cpu::avx2::I8 { scales };
         crate::cpu::avx2::panel(w, a, lda, m, k, q, NR, NR, ncols, c, ldc, acc);
         return;
@@ -804,85 +852,6 @@ unsafe fn int8_panel_gemm(
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-mod bf16x86 {
-    //! AVX-512F `R × 32` panel kernel reading bf16 weights (widened to f32 in registers).
-    use super::NR;
-    use std::arch::x86_64::*;
-
-    /// Dispatches `r` (1..=12) rows.
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn panel(
-        r: usize,
-        a: *const f32,
-        lda: usize,
-        k: usize,
-        b: *const u16,
-        ncols: usize,
-        c: *mut f32,
-        ldc: usize,
-        acc: bool,
-    ) {
-        macro_rules! go {
-            ($($n:literal)*) => {
-                match r {
-                    $($n => mk::<$n>(a, lda, k, b, ncols, c, ldc, acc),)*
-                    _ => unreachable!(),
-                }
-            };
-        }
-        go!(1 2 3 4 5 6 7 8 9 10 11 12)
-    }
-
-    #[inline(always)]
-    fn mask16(n: usize) -> u16 {
-        if n >= 16 {
-            u16::MAX
-        } else {
-            ((1u32 << n) - 1) as u16
-        }
-    }
-
-    #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn mk<const R: usize>(
-        a: *const f32,
-        lda: usize,
-        k: usize,
-        b: *const u16,
-        ncols: usize,
-        c: *mut f32,
-        ldc: usize,
-        acc: bool,
-    ) {
-        let mut c0 = [_mm512_setzero_ps(); R];
-        let mut c1 = [_mm512_setzero_ps(); R];
-        for p in 0..k {
-            let bp = b.add(p * NR);
-            let h0 = _mm256_loadu_si256(bp as *const __m256i);
-            let h1 = _mm256_loadu_si256(bp.add(16) as *const __m256i);
-            let b0 = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(h0)));
-            let b1 = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(h1)));
-            for i in 0..R {
-                let av = _mm512_set1_ps(*a.add(i * lda + p));
-                c0[i] = _mm512_fmadd_ps(av, b0, c0[i]);
-                c1[i] = _mm512_fmadd_ps(av, b1, c1[i]);
-            }
-        }
-        let (s0, s1) = (mask16(ncols), mask16(ncols.saturating_sub(16)));
-        for i in 0..R {
-            let cp = c.add(i * ldc);
-            let (mut v0, mut v1) = (c0[i], c1[i]);
-            if acc {
-                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(s0, cp));
-                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(s1, cp.add(16)));
-            }
-            _mm512_mask_storeu_ps(cp, s0, v0);
-            _mm512_mask_storeu_ps(cp.add(16), s1, v1);
-        }
-    }
-}
-
 /// Raw pointer that may cross threads (each thread writes a disjoint column range).
 #[derive(Clone, Copy)]
 struct SendPtr<T>(T);
@@ -894,6 +863,14 @@ mod tests {
     use super::*;
     use crate::ops::activation::gelu_f64;
     use crate::rng::{normal_tensor, Rng};
+
+    /// The vector kernel levels this CPU runs (the panel kernels are called at each).
+    fn vector_levels() -> Vec<Isa> {
+        crate::cpu::available_levels()
+            .into_iter()
+            .filter(|&i| i != Isa::Amx)
+            .collect()
+    }
 
     /// The f64 oracle: `act(x Wᵀ + b)` (+ old when accumulating).
     fn naive(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Epilogue) -> Vec<f64> {
@@ -986,28 +963,30 @@ mod tests {
                     "{rows}x{k}x{n} [{i}] {g} vs {e}"
                 );
             }
-            // Portable fallback on the same data.
-            if let Panels::Bf16(p) = &lin.w {
-                let mut out = vec![0.0f32; rows * n];
-                for pnl in 0..n.div_ceil(NR) {
-                    unsafe {
-                        bf16_panel_gemm(
-                            Isa::Scalar,
-                            x.data().as_ptr(),
-                            k,
-                            rows,
-                            k,
-                            p.as_ptr().add(pnl * k * NR),
-                            NR.min(n - pnl * NR),
-                            out.as_mut_ptr().add(pnl * NR),
-                            n,
-                            false,
-                        )
-                    };
-                }
-                let want = naive(&x, &wr, None, Epilogue::None);
-                for (i, (&g, &e)) in out.iter().zip(&want).enumerate() {
-                    assert!((g as f64 - e).abs() <= tol, "scalar [{i}] {g} vs {e}");
+            // Every kernel path (portable loop, AVX2, AVX-512) on the same data.
+            for isa in vector_levels() {
+                if let Panels::Bf16(p) = &lin.w {
+                    let mut out = vec![0.0f32; rows * n];
+                    for pnl in 0..n.div_ceil(NR) {
+                        unsafe {
+                            bf16_panel_gemm(
+                                isa,
+                                x.data().as_ptr(),
+                                k,
+                                rows,
+                                k,
+                                p.as_ptr().add(pnl * k * NR),
+                                NR.min(n - pnl * NR),
+                                out.as_mut_ptr().add(pnl * NR),
+                                n,
+                                false,
+                            )
+                        };
+                    }
+                    let want = naive(&x, &wr, None, Epilogue::None);
+                    for (i, (&g, &e)) in out.iter().zip(&want).enumerate() {
+                        assert!((g as f64 - e).abs() <= tol, "{isa} [{i}] {g} vs {e}");
+                    }
                 }
             }
         }
@@ -1050,29 +1029,31 @@ mod tests {
                     assert!((g - e).abs() <= tol, "{rows}x{k}x{n} ({i},{j}) {g} vs {e}");
                 }
             }
-            // Portable fallback on the same panels.
-            if let Panels::Int8 { q, scales } = &lin.w {
-                let mut out = vec![0.0f32; rows * n];
-                for pnl in 0..n.div_ceil(NR) {
-                    unsafe {
-                        int8_panel_gemm(
-                            Isa::Scalar,
-                            x.data().as_ptr(),
-                            k,
-                            rows,
-                            k,
-                            q.as_ptr().add(pnl * k * NR),
-                            scales.as_ptr().add(pnl * NR),
-                            NR.min(n - pnl * NR),
-                            out.as_mut_ptr().add(pnl * NR),
-                            n,
-                            false,
-                        )
-                    };
-                }
-                let want = naive(&x, &wq, None, Epilogue::None);
-                for (i, (&g, &e)) in out.iter().zip(&want).enumerate() {
-                    assert!((g as f64 - e).abs() <= tol, "scalar [{i}] {g} vs {e}");
+            // Every kernel path (portable loop, AVX2, AVX-512) on the same panels.
+            for isa in vector_levels() {
+                if let Panels::Int8 { q, scales } = &lin.w {
+                    let mut out = vec![0.0f32; rows * n];
+                    for pnl in 0..n.div_ceil(NR) {
+                        unsafe {
+                            int8_panel_gemm(
+                                isa,
+                                x.data().as_ptr(),
+                                k,
+                                rows,
+                                k,
+                                q.as_ptr().add(pnl * k * NR),
+                                scales.as_ptr().add(pnl * NR),
+                                NR.min(n - pnl * NR),
+                                out.as_mut_ptr().add(pnl * NR),
+                                n,
+                                false,
+                            )
+                        };
+                    }
+                    let want = naive(&x, &wq, None, Epilogue::None);
+                    for (i, (&g, &e)) in out.iter().zip(&want).enumerate() {
+                        assert!((g as f64 - e).abs() <= tol, "{isa} [{i}] {g} vs {e}");
+                    }
                 }
             }
         }
@@ -1235,7 +1216,7 @@ mod timing {
 #[cfg(test)]
 mod cpu_rates {
     use super::*;
-    use crate::cpu::peak::{avx2_fma_gflops_per_cpu_second, process_cpu_ns};
+    use crate::cpu::peak::{active_fma_gflops_per_cpu_second, process_cpu_ns};
     use crate::rng::{normal_tensor, Rng};
 
     /// GFLOP per CPU-second of the step linears on the paper step's B = 64 and B = 1 shapes,
@@ -1245,7 +1226,7 @@ mod cpu_rates {
     #[test]
     #[ignore]
     fn step_linear_cpu_rates() {
-        let peak = avx2_fma_gflops_per_cpu_second(0.3).unwrap_or(f64::NAN);
+        let peak = active_fma_gflops_per_cpu_second(0.3).unwrap_or(f64::NAN);
         eprintln!(
             "core peak {peak:.1} GFLOP per CPU-second [{}]",
             crate::cpu::isa_name()
