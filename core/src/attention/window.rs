@@ -512,7 +512,10 @@ mod tests {
     use super::*;
     use crate::attention::testutil::{rand, rel_err};
 
-    const CASES: [(usize, usize, usize, usize, usize, usize, usize, usize); 6] = [
+    /// (b, h, t, m, n, dk, dv, k).
+    type Case = (usize, usize, usize, usize, usize, usize, usize, usize);
+
+    const CASES: [Case; 6] = [
         // (b, h, t, m, n, dk, dv, k)
         (2, 2, 5, 3, 8, 16, 3, 0),
         (2, 1, 6, 8, 16, 8, 16, 1),

@@ -409,7 +409,8 @@ mod tests {
             // Keep the divisor away from 0.
             let b = normal_tensor(&mut rng, &sb, 0.0, 1.0).map(|x| x.signum() * (x.abs() + 0.5));
             type Kernel = fn(&Tensor, &Tensor) -> Tensor;
-            let checks: [(Kernel, fn(f32, f32) -> f32); 4] = [
+            type Oracle = fn(f32, f32) -> f32;
+            let checks: [(Kernel, Oracle); 4] = [
                 (add, |x, y| x + y),
                 (sub, |x, y| x - y),
                 (mul, |x, y| x * y),
