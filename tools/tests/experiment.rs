@@ -616,6 +616,12 @@ fn done_cells_are_restored_from_a_committed_results_file() {
     run_exp(&sp, &out_a, &[]);
     let committed = tmp.path().join("results.json");
     std::fs::copy(out_a.join("results.json"), &committed).unwrap();
+    // Each session records its CPU, and the report names the CPUs of every session.
+    let report_a = text(&out_a.join("report.md"));
+    assert!(
+        report_a.contains("in 1 session(s); report written on"),
+        "{report_a}"
+    );
 
     // A new machine: only the results file is left. Restored, the report is the same and
     // `run` has nothing to train.
@@ -684,6 +690,9 @@ fn done_cells_are_restored_from_a_committed_results_file() {
     for c in legacy["cells"].as_array_mut().unwrap() {
         c.as_object_mut().unwrap().remove("settings");
     }
+    for x in legacy["sessions"].as_array_mut().unwrap() {
+        x.as_object_mut().unwrap().remove("cpu");
+    }
     let legacy_file = tmp.path().join("legacy.json");
     std::fs::write(&legacy_file, legacy.to_string()).unwrap();
     let longer = write_spec(
@@ -727,4 +736,17 @@ fn done_cells_are_restored_from_a_committed_results_file() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains("2 cells restored"), "{err}");
     }
+    let out_legacy = tmp.path().join("out-c-legacy");
+    run_ok(&[
+        "experiment",
+        "report",
+        sp.to_str().unwrap(),
+        "--out",
+        out_legacy.to_str().unwrap(),
+    ]);
+    let report = text(&out_legacy.join("report.md"));
+    assert!(
+        report.contains("CPU not recorded in 1 session(s)"),
+        "{report}"
+    );
 }

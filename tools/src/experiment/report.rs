@@ -53,14 +53,36 @@ pub fn render(r: &Results) -> String {
     } else {
         commits.join("`, `")
     };
+    // The CPUs the cells ran on: a study may move between machines.
+    let mut cpus: Vec<(String, usize)> = Vec::new();
+    for x in &r.sessions {
+        let name = x.cpu.clone().unwrap_or_else(|| "not recorded".into());
+        match cpus.iter_mut().find(|(c, _)| *c == name) {
+            Some(e) => e.1 += 1,
+            None => cpus.push((name, 1)),
+        }
+    }
+    let cpu = if cpus.is_empty() {
+        format!("CPU {} ({})", r.machine.cpu_model, r.machine.isa)
+    } else {
+        let per: Vec<String> = cpus
+            .iter()
+            .map(|(c, n)| format!("{c} in {n} session(s)"))
+            .collect();
+        format!(
+            "CPU {}; report written on {} ({})",
+            per.join(", "),
+            r.machine.cpu_model,
+            r.machine.isa
+        )
+    };
     let _ = writeln!(
         s,
-        "Spec `{}`; commit `{}`; CPU {} ({}), {} threads; {} session(s) (jobs × threads: {}), \
+        "Spec `{}`; commit `{}`; {}, {} threads; {} session(s) (jobs × threads: {}), \
          total wall time {}.\n",
         r.spec_file,
         commits,
-        r.machine.cpu_model,
-        r.machine.isa,
+        cpu,
         r.machine.threads,
         r.sessions.len(),
         if jobs.is_empty() {

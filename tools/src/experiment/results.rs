@@ -37,6 +37,10 @@ pub struct Session {
     pub cells_finished: usize,
     /// The commit it ran.
     pub git_commit: String,
+    /// CPU model and ISA path it ran on (`model (isa)`); absent in sessions recorded before
+    /// sessions recorded it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu: Option<String>,
 }
 
 /// Every session recorded in `out` (empty when none).

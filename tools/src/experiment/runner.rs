@@ -138,6 +138,11 @@ pub fn run_experiment(spec: &Spec, opts: &RunOptions) -> Result<Results> {
         threads_per_job: per_job,
         cells_finished: 0,
         git_commit: git_commit(),
+        cpu: Some(format!(
+            "{} ({})",
+            super::machine::cpu_model(),
+            super::machine::isa()
+        )),
     };
     progress.log(&format!(
         "experiment {} ({}): {} cells, {} selected, {} to run; {jobs} job(s) × {per_job} thread(s); output {}",
