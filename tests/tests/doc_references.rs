@@ -194,7 +194,14 @@ fn every_path_the_docs_name_exists() {
             // From the repository root, next to the doc, or (short forms in a crate's
             // context, e.g. `ops/matmul.rs`) inside one crate.
             let mut bases = vec![root.clone(), doc.parent().unwrap_or(&root).to_path_buf()];
-            for krate in ["core", "autograd", "models", "sim-bridge", "tools", "python"] {
+            for krate in [
+                "core",
+                "autograd",
+                "models",
+                "sim-bridge",
+                "tools",
+                "python",
+            ] {
                 bases.push(root.join(krate));
                 bases.push(root.join(krate).join("src"));
             }
