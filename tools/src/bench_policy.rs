@@ -93,6 +93,16 @@ pub struct Row {
     pub on: crate::experiment::machine::RunOn,
 }
 
+/// Prints timed rows to stderr as they come in (one line each).
+fn print_rows(rows: &[Row]) {
+    for x in rows {
+        eprintln!(
+            "{} {} B={} {}: {:.3} ms",
+            x.arch, x.config, x.batch, x.imp, x.median_ms
+        );
+    }
+}
+
 /// The paper's state-observation spec: P = 9, E = 30, A = 8.
 fn state_spec() -> EnvSpec {
     EnvSpec::paper_state("bench-policy")
@@ -604,12 +614,7 @@ pub fn run(args: Args) -> Result<()> {
             save_policy(&ckpt, policy.as_ref(), &BTreeMap::new())?;
             match module_rows(py, &ckpt, &label, &batches, budget, min_reps) {
                 Ok(r) => {
-                    for x in &r {
-                        eprintln!(
-                            "{} {} B={} {}: {:.3} ms",
-                            x.arch, x.config, x.batch, x.imp, x.median_ms
-                        );
-                    }
+                    print_rows(&r);
                     rows.extend(r);
                 }
                 Err(e) => eprintln!("note: crosta-py rows skipped: {e:#}"),
@@ -663,12 +668,7 @@ pub fn run(args: Args) -> Result<()> {
         for g in &groups {
             match torch_rows(py, g, budget, min_reps) {
                 Ok(r) => {
-                    for x in &r {
-                        eprintln!(
-                            "{} {} B={} {}: {:.3} ms",
-                            x.arch, x.config, x.batch, x.imp, x.median_ms
-                        );
-                    }
+                    print_rows(&r);
                     rows.extend(r);
                 }
                 Err(e) => {
