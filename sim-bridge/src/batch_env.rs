@@ -7,6 +7,7 @@
 use crate::env::{Env, Observation, StepResult, WorldView};
 use crate::error::{Result, SimError};
 use crosta_core::EnvSpec;
+use std::ops::Range;
 
 /// Worker processes for `n` envs: `requested` when given (capped at `n`), else one per core
 /// up to `n` (more processes than cores only add memory and switching).
@@ -47,6 +48,38 @@ pub trait BatchEnv: Send {
         active: &[bool],
         next_seeds: &[u64],
     ) -> Result<Vec<Option<Stepped>>>;
+    /// The envs in groups that simulate concurrently (one per worker process): contiguous
+    /// ranges covering `0..len` in order. Default: one group. With several, `VecEnv`'s
+    /// evaluation steps each group on its own ([`BatchEnv::start_group`] /
+    /// [`BatchEnv::finish_group`]) so that the policy runs for one group while the others
+    /// simulate.
+    fn groups(&self) -> Vec<Range<usize>> {
+        vec![0..self.len()]
+    }
+
+    /// Starts a step of group `g`'s envs without waiting for it: `actions`, `active`,
+    /// `next_seeds` as in [`BatchEnv::step_all`] but for the group's envs only (at least one
+    /// active). Only backends with several groups implement it.
+    fn start_group(
+        &mut self,
+        g: usize,
+        actions: &[f32],
+        active: &[bool],
+        next_seeds: &[u64],
+    ) -> Result<()> {
+        let _ = (actions, active, next_seeds);
+        Err(SimError::InvalidOption(format!(
+            "this backend steps its envs as one batch, not group {g} apart"
+        )))
+    }
+
+    /// Waits for the step [`BatchEnv::start_group`] started: one entry per env of the group.
+    fn finish_group(&mut self, g: usize) -> Result<Vec<Option<Stepped>>> {
+        Err(SimError::InvalidOption(format!(
+            "this backend steps its envs as one batch, not group {g} apart"
+        )))
+    }
+
     /// Privileged views (for batched experts); `None` where a backend has none.
     fn world_views(&self) -> Vec<Option<WorldView>> {
         vec![None; self.len()]

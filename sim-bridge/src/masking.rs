@@ -102,6 +102,13 @@ impl MaskSchedule {
 
     /// `[B]` presence flags for the next step (`episode_start[i]` restarts env i's schedule).
     pub fn next(&mut self, episode_start: &[bool]) -> Vec<bool> {
+        self.next_rows(0, episode_start)
+    }
+
+    /// [`MaskSchedule::next`] for envs `first .. first + episode_start.len()` only (each env
+    /// has its own stream, so stepping the batch by row blocks gives every env the same flags
+    /// as stepping it whole).
+    pub fn next_rows(&mut self, first: usize, episode_start: &[bool]) -> Vec<bool> {
         let Some(cfg) = self.cfg else {
             return vec![true; episode_start.len()];
         };
@@ -109,7 +116,8 @@ impl MaskSchedule {
         episode_start
             .iter()
             .enumerate()
-            .map(|(i, &start)| {
+            .map(|(j, &start)| {
+                let i = first + j;
                 let rng = &mut self.rng[i];
                 if start {
                     self.remaining[i] = rng.int(0, hi);

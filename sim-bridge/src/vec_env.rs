@@ -3,12 +3,13 @@
 //! stepping itself is a [`BatchEnv`] backend chosen by the task's registered simulator
 //! (in-process envs, ManiSkill worker processes, ManiSkill GPU simulation).
 
-use crate::batch_env::{BatchEnv, LocalEnvs};
+use crate::batch_env::{BatchEnv, LocalEnvs, Stepped};
 use crate::env::{Env, FailureKind, Frames, Observation, WorldView};
 use crate::error::{Result, SimError};
 use crate::registry::{make_batch, EnvOptions};
 use crosta_core::EnvSpec;
 use serde::{Deserialize, Serialize};
+use std::ops::Range;
 
 /// Observations of the whole batch, row-major `[B, dim]`.
 #[derive(Clone, Debug, PartialEq)]
@@ -33,6 +34,22 @@ pub struct BatchObs {
 pub trait BatchPolicy {
     /// Actions for every environment of the batch.
     fn act(&mut self, obs: &BatchObs) -> Vec<f32>;
+
+    /// True when the policy can step fixed blocks of rows apart ([`BatchPolicy::act_rows`])
+    /// and gives every row the same actions, bit for bit, as when the batch is stepped whole
+    /// (rows independent, each block's state kept apart). Then [`VecEnv::evaluate_with`]
+    /// steps each worker process's envs as soon as that worker answers, while the others
+    /// still simulate. Default false: the whole batch, one call per step.
+    fn steps_rows_alike(&self) -> bool {
+        false
+    }
+
+    /// Actions `[R, A]` for rows `rows` of the batch alone (`obs` holds just those R rows);
+    /// called only when [`BatchPolicy::steps_rows_alike`], always with the same blocks.
+    fn act_rows(&mut self, rows: Range<usize>, obs: &BatchObs) -> Vec<f32> {
+        let _ = rows;
+        self.act(obs)
+    }
 }
 
 impl<F: FnMut(&BatchObs) -> Vec<f32>> BatchPolicy for F {
@@ -78,6 +95,14 @@ pub struct BatchStep {
     pub success: Vec<bool>,
     /// Episodes that ended in this step.
     pub finished: Vec<EpisodeStats>,
+}
+
+/// One env's step, as [`BatchStep`] reports it.
+struct StepFlags {
+    reward: f32,
+    terminated: bool,
+    truncated: bool,
+    success: bool,
 }
 
 /// Which env slot runs which episode in [`VecEnv::evaluate_with`].
@@ -238,10 +263,15 @@ impl VecEnv {
     }
 
     fn batch_obs(&self) -> BatchObs {
+        self.batch_obs_rows(0..self.obs.len())
+    }
+
+    /// The observations of envs `rows` as a batch of `rows.len()`.
+    fn batch_obs_rows(&self, rows: Range<usize>) -> BatchObs {
         let mut rgb: Vec<Frames> = self.spec.cameras.iter().map(Frames::for_camera).collect();
-        let mut proprio = Vec::with_capacity(self.obs.len() * self.spec.proprio_dim);
-        let mut extero = Vec::with_capacity(self.obs.len() * self.spec.extero_dim);
-        for o in &self.obs {
+        let mut proprio = Vec::with_capacity(rows.len() * self.spec.proprio_dim);
+        let mut extero = Vec::with_capacity(rows.len() * self.spec.extero_dim);
+        for o in &self.obs[rows.clone()] {
             proprio.extend_from_slice(&o.proprio);
             extero.extend_from_slice(&o.extero);
             for (f, (_, img)) in rgb.iter_mut().zip(o.rgb.iter()) {
@@ -249,13 +279,13 @@ impl VecEnv {
             }
         }
         BatchObs {
-            batch: self.obs.len(),
+            batch: rows.len(),
             proprio_dim: self.spec.proprio_dim,
             extero_dim: self.spec.extero_dim,
             proprio,
             extero,
             rgb,
-            episode_start: self.start.clone(),
+            episode_start: self.start[rows].to_vec(),
         }
     }
 
@@ -306,46 +336,70 @@ impl VecEnv {
         let active = active.unwrap_or(&all);
         let stepped = self.envs.step_all(actions, active, next_seeds)?;
         for (i, st) in stepped.into_iter().enumerate() {
-            let Some(st) = st else {
-                self.start[i] = false;
+            let Some((r, ended)) = self.absorb(i, st, next_seeds[i]) else {
                 continue;
             };
-            let r = st.result;
-            self.len[i] += 1;
-            self.ret[i] += r.reward;
-            self.grasped[i] |= r.info.holding;
-            self.failures[i].extend_from_slice(&r.info.failures);
             out.reward[i] = r.reward;
             out.terminated[i] = r.terminated;
             out.truncated[i] = r.truncated;
             out.success[i] = r.success;
-            match st.next {
-                Some(next) => {
-                    out.finished.push(EpisodeStats {
-                        env: i,
-                        seed: self.seed[i],
-                        len: self.len[i],
-                        ret: self.ret[i],
-                        success: r.success,
-                        grasped: std::mem::take(&mut self.grasped[i]),
-                        failures: std::mem::take(&mut self.failures[i]),
-                        error: st.error,
-                    });
-                    self.episode[i] += 1;
-                    self.seed[i] = next_seeds[i];
-                    self.obs[i] = next;
-                    self.start[i] = true;
-                    self.len[i] = 0;
-                    self.ret[i] = 0.0;
-                }
-                None => {
-                    self.obs[i] = r.obs;
-                    self.start[i] = false;
-                }
-            }
+            out.finished.extend(ended);
         }
         out.obs = self.batch_obs();
         Ok(out)
+    }
+
+    /// Books env `i`'s outcome of a step (`None`: it was not stepped; an ended episode's env
+    /// starts its next one, seeded `next_seed`): its reward and flags and, when its episode
+    /// ended, the episode.
+    fn absorb(
+        &mut self,
+        i: usize,
+        st: Option<Stepped>,
+        next_seed: u64,
+    ) -> Option<(StepFlags, Option<EpisodeStats>)> {
+        let Some(st) = st else {
+            self.start[i] = false;
+            return None;
+        };
+        let r = st.result;
+        self.len[i] += 1;
+        self.ret[i] += r.reward;
+        self.grasped[i] |= r.info.holding;
+        self.failures[i].extend_from_slice(&r.info.failures);
+        let flags = StepFlags {
+            reward: r.reward,
+            terminated: r.terminated,
+            truncated: r.truncated,
+            success: r.success,
+        };
+        let ended = match st.next {
+            Some(next) => {
+                let e = EpisodeStats {
+                    env: i,
+                    seed: self.seed[i],
+                    len: self.len[i],
+                    ret: self.ret[i],
+                    success: r.success,
+                    grasped: std::mem::take(&mut self.grasped[i]),
+                    failures: std::mem::take(&mut self.failures[i]),
+                    error: st.error,
+                };
+                self.episode[i] += 1;
+                self.seed[i] = next_seed;
+                self.obs[i] = next;
+                self.start[i] = true;
+                self.len[i] = 0;
+                self.ret[i] = 0.0;
+                Some(e)
+            }
+            None => {
+                self.obs[i] = r.obs;
+                self.start[i] = false;
+                None
+            }
+        };
+        Some((flags, ended))
     }
 
     /// Reset, then run `policy` (one call per step for the whole batch) until exactly the
@@ -373,71 +427,178 @@ impl VecEnv {
         episodes: usize,
     ) -> Result<EvalStats> {
         let n = self.envs.len() as u64;
-        let quota: Vec<u64> = (0..n).map(|i| (episodes as u64 + n - 1 - i) / n).collect();
-        let mut obs = self.reset();
-        let mut done = vec![0u64; n as usize];
-        let mut stats = Vec::with_capacity(episodes);
-        while stats.len() < episodes {
-            let active: Vec<bool> = (0..n as usize).map(|i| done[i] < quota[i]).collect();
-            let actions = policy.act(&obs);
-            let r = self.step_masked(&actions, Some(&active))?;
-            for f in r.finished {
-                done[f.env] += 1;
-                stats.push(f);
-            }
-            obs = r.obs;
-        }
-        stats.sort_by_key(|e| e.seed);
-        Ok(EvalStats { episodes: stats })
+        let mut rule = FixedRule {
+            quota: (0..n).map(|i| (episodes as u64 + n - 1 - i) / n).collect(),
+            done: vec![0; n as usize],
+        };
+        self.run_episodes(policy, episodes, &mut rule)
     }
 
-    /// [`Schedule::Dynamic`]: `current[i]` / `claimed[i]` are the episode indices slot i runs
-    /// now and next (None: none left for it).
     fn evaluate_dynamic(
         &mut self,
         policy: &mut dyn BatchPolicy,
         episodes: usize,
     ) -> Result<EvalStats> {
         let n = self.envs.len();
-        let total = episodes as u64;
-        let mut obs = self.reset();
-        let mut unclaimed = 0u64;
-        let mut claim = || {
-            (unclaimed < total).then(|| {
-                unclaimed += 1;
-                unclaimed - 1
-            })
+        let mut rule = DynamicRule {
+            total: episodes as u64,
+            unclaimed: 0,
+            current: vec![],
+            claimed: vec![],
         };
         // Slot i starts on episode i (the reset gave it seed base + i), then claims one more.
-        let mut current: Vec<Option<u64>> = (0..n).map(|_| claim()).collect();
-        let mut claimed: Vec<Option<u64>> =
-            current.iter().map(|c| c.and_then(|_| claim())).collect();
+        rule.current = (0..n).map(|_| rule.claim()).collect();
+        rule.claimed = (0..n)
+            .map(|i| rule.current[i].and_then(|_| rule.claim()))
+            .collect();
+        self.run_episodes(policy, episodes, &mut rule)
+    }
+
+    /// Reset, then step until `episodes` episodes are done, `rule` deciding which envs step
+    /// and with which seeds they restart. With one group of envs (in-process envs, one worker)
+    /// or a policy that steps only whole batches: one policy call and one `step_all` per
+    /// step. With several groups (worker processes) and a policy whose rows step alike
+    /// ([`BatchPolicy::steps_rows_alike`]), **pipelined**: each group's envs are stepped by the
+    /// policy as soon as that group's step returns and sent on while the other groups still
+    /// simulate, so the policy step leaves the workers' critical path. The groups are served
+    /// round robin in order, so episodes end, and the rule sees them, in the same order as in
+    /// the unpipelined loop (step by step, slot order within a step): the same episodes, with
+    /// the same seeds, on the same slots, bit for bit.
+    fn run_episodes(
+        &mut self,
+        policy: &mut dyn BatchPolicy,
+        episodes: usize,
+        rule: &mut dyn SlotRule,
+    ) -> Result<EvalStats> {
+        let n = self.envs.len();
+        self.reset();
+        let groups = self.envs.groups();
         let mut stats = Vec::with_capacity(episodes);
-        while stats.len() < episodes {
-            let active: Vec<bool> = current.iter().map(|c| c.is_some()).collect();
-            // A slot with nothing claimed is reset with a seed past the range (unused; the
-            // fixed schedule does the same), so its env's history stays deterministic.
-            let next_seeds: Vec<u64> = (0..n)
-                .map(|i| {
-                    let k = claimed[i].unwrap_or(total + i as u64);
-                    self.base_seed.wrapping_add(k)
-                })
-                .collect();
-            let actions = policy.act(&obs);
-            let r = self.step_seeded(&actions, Some(&active), &next_seeds)?;
-            // `finished` is in slot order, so slots starting together claim in slot order.
-            for f in r.finished {
-                let i = f.env;
-                current[i] = claimed[i].take();
-                if current[i].is_some() {
-                    claimed[i] = claim();
+        if groups.len() < 2 || !policy.steps_rows_alike() {
+            let mut obs = self.batch_obs();
+            while stats.len() < episodes {
+                let active: Vec<bool> = (0..n).map(|i| rule.active(i)).collect();
+                let next_seeds: Vec<u64> = (0..n).map(|i| rule.next_seed(self, i)).collect();
+                let actions = policy.act(&obs);
+                let r = self.step_seeded(&actions, Some(&active), &next_seeds)?;
+                // `finished` is in slot order.
+                for f in r.finished {
+                    rule.finished(&f);
+                    stats.push(f);
                 }
-                stats.push(f);
+                obs = r.obs;
             }
-            obs = r.obs;
+        } else {
+            let a = self.spec.action_dim;
+            // Starts group g's next step: its seeds, or None when none of its envs is active.
+            let mut start = |v: &mut Self, g: usize, rule: &dyn SlotRule| -> Result<_> {
+                let rows = groups[g].clone();
+                let active: Vec<bool> = rows.clone().map(|i| rule.active(i)).collect();
+                if !active.contains(&true) {
+                    return Ok(None);
+                }
+                let seeds: Vec<u64> = rows.clone().map(|i| rule.next_seed(v, i)).collect();
+                let actions = policy.act_rows(rows.clone(), &v.batch_obs_rows(rows.clone()));
+                if actions.len() != rows.len() * a {
+                    return Err(SimError::BatchSize {
+                        expected: rows.len() * a,
+                        got: actions.len(),
+                    });
+                }
+                v.envs.start_group(g, &actions, &active, &seeds)?;
+                Ok(Some(seeds))
+            };
+            // The next seeds each group's step in flight was sent with.
+            let mut in_flight: Vec<Option<Vec<u64>>> = vec![];
+            for g in 0..groups.len() {
+                in_flight.push(start(self, g, rule)?);
+            }
+            // Rounds: every group in flight, in order.
+            while in_flight.iter().any(|f| f.is_some()) {
+                for g in 0..groups.len() {
+                    let Some(seeds) = in_flight[g].take() else {
+                        continue;
+                    };
+                    let stepped: Vec<Option<Stepped>> = self.envs.finish_group(g)?;
+                    for (j, st) in stepped.into_iter().enumerate() {
+                        let i = groups[g].start + j;
+                        if let Some((_, Some(f))) = self.absorb(i, st, seeds[j]) {
+                            rule.finished(&f);
+                            stats.push(f);
+                        }
+                    }
+                    in_flight[g] = start(self, g, rule)?;
+                }
+            }
         }
         stats.sort_by_key(|e| e.seed);
         Ok(EvalStats { episodes: stats })
+    }
+}
+
+/// Which envs of an evaluation step, and which seed each restarts with when its episode
+/// ends ([`Schedule`]).
+trait SlotRule {
+    /// Whether slot i still runs an episode.
+    fn active(&self, i: usize) -> bool;
+    /// The seed slot i restarts with when its current episode ends.
+    fn next_seed(&self, v: &VecEnv, i: usize) -> u64;
+    /// Books an ended episode (called in the order episodes end: step by step, slot order).
+    fn finished(&mut self, f: &EpisodeStats);
+}
+
+/// [`Schedule::Fixed`]: slot i runs its quota of episodes `base + k·B + i`.
+struct FixedRule {
+    quota: Vec<u64>,
+    done: Vec<u64>,
+}
+
+impl SlotRule for FixedRule {
+    fn active(&self, i: usize) -> bool {
+        self.done[i] < self.quota[i]
+    }
+    fn next_seed(&self, v: &VecEnv, i: usize) -> u64 {
+        v.seed_for(i, v.episode[i] + 1)
+    }
+    fn finished(&mut self, f: &EpisodeStats) {
+        self.done[f.env] += 1;
+    }
+}
+
+/// [`Schedule::Dynamic`]: `current[i]` / `claimed[i]` are the episode indices slot i runs
+/// now and next (None: none left for it).
+struct DynamicRule {
+    total: u64,
+    unclaimed: u64,
+    current: Vec<Option<u64>>,
+    claimed: Vec<Option<u64>>,
+}
+
+impl DynamicRule {
+    fn claim(&mut self) -> Option<u64> {
+        (self.unclaimed < self.total).then(|| {
+            self.unclaimed += 1;
+            self.unclaimed - 1
+        })
+    }
+}
+
+impl SlotRule for DynamicRule {
+    fn active(&self, i: usize) -> bool {
+        self.current[i].is_some()
+    }
+    /// A slot with nothing claimed is reset with a seed past the range (unused; the fixed
+    /// schedule does the same), so its env's history stays deterministic.
+    fn next_seed(&self, v: &VecEnv, i: usize) -> u64 {
+        let k = self.claimed[i].unwrap_or(self.total + i as u64);
+        v.base_seed.wrapping_add(k)
+    }
+    fn finished(&mut self, f: &EpisodeStats) {
+        let i = f.env;
+        self.current[i] = self.claimed[i].take();
+        if self.current[i].is_some() {
+            self.claimed[i] = self.claim();
+        }
     }
 }
 

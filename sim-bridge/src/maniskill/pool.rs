@@ -22,6 +22,7 @@ use crate::error::{Result, SimError};
 use crate::registry::EnvOptions;
 use crosta_core::EnvSpec;
 use serde_json::json;
+use std::ops::Range;
 use std::time::{Duration, Instant};
 
 /// A pool for ManiSkill task `id` (`maniskill:<env id>`) unless `opts.workers` is `Some(0)`
@@ -66,6 +67,8 @@ pub struct WorkerPool {
     timeout: Option<Duration>,
     /// Time accounting (`CROSTA_WORKER_PROFILE`).
     profile: Option<Profile>,
+    /// Each worker's step sent and not yet read.
+    in_flight: Vec<Option<InFlight>>,
 }
 
 /// Where a pool's time went (printed when the pool is dropped).
@@ -88,6 +91,10 @@ struct Profile {
     in_step_reset_s: Vec<f64>,
     env_steps: Vec<usize>,
     idle_steps: Vec<usize>,
+    /// Pipelined evaluation (`finish_group`): steps of each worker and the time this process
+    /// waited for each worker's replies.
+    group_steps: Vec<usize>,
+    wait_s: Vec<f64>,
 }
 
 impl Profile {
@@ -105,7 +112,8 @@ impl Profile {
              reset_all {}× {:.2} s; step_all {}× {:.2} ms mean, of which the slowest worker's \
              Python {:.2} ms (CPU {:.2} ms), the rest (pipes, parsing, waiting for the OS) \
              {:.2} ms; per worker: Python s in steps [{}] (CPU [{}]), of it in-step resets [{}], \
-             active env steps {:?}, idle steps {:?}",
+             active env steps {:?}, idle steps {:?}; pipelined group steps {:?}, waiting for \
+             each worker [{}] s",
             self.start_s,
             list(&self.startup_cpu_s),
             self.resets,
@@ -120,6 +128,8 @@ impl Profile {
             list(&self.in_step_reset_s),
             self.env_steps,
             self.idle_steps,
+            self.group_steps,
+            list(&self.wait_s),
         )
     }
 }
@@ -172,6 +182,8 @@ impl WorkerPool {
                 in_step_reset_s: vec![0.0; w],
                 env_steps: vec![0; w],
                 idle_steps: vec![0; w],
+                group_steps: vec![0; w],
+                wait_s: vec![0.0; w],
                 ..Profile::default()
             });
         Ok(WorkerPool {
@@ -182,6 +194,7 @@ impl WorkerPool {
             pending: None,
             timeout: None,
             profile,
+            in_flight: (0..w).map(|_| None).collect(),
         })
     }
 
@@ -303,6 +316,7 @@ impl BatchEnv for WorkerPool {
     }
 
     fn reset_all(&mut self, seeds: &[u64]) -> Vec<Observation> {
+        self.drain();
         let t0 = Instant::now();
         self.pending = None;
         let mut out = Vec::with_capacity(seeds.len());
@@ -339,88 +353,38 @@ impl BatchEnv for WorkerPool {
         if let Some(e) = self.pending.take() {
             return Err(SimError::External(format!("reset failed earlier: {e}")));
         }
+        self.drain();
         let t0 = Instant::now();
         let a = self.spec.action_dim;
         if let Some(index) = actions.iter().position(|v| !v.is_finite()) {
             return Err(SimError::NonFiniteAction { index: index % a });
         }
         // Send to every worker first, then read: the workers simulate in parallel.
-        let mut sent: Vec<Option<std::result::Result<Vec<usize>, CallError>>> = vec![];
-        for k in 0..self.workers.len() {
+        let mut stepping = vec![false; self.workers.len()];
+        for (k, stepping) in stepping.iter_mut().enumerate() {
             let (first, count) = self.blocks[k];
-            let envs: Vec<usize> = (0..count).filter(|&j| active[first + j]).collect();
-            if envs.is_empty() {
-                sent.push(None);
-                continue;
+            let r = first..first + count;
+            if active[r.clone()].contains(&true) {
+                self.send_step(
+                    k,
+                    &actions[first * a..(first + count) * a],
+                    &active[r.clone()],
+                    &next_seeds[r],
+                );
+                *stepping = true;
+            } else if let Some(p) = &mut self.profile {
+                p.idle_steps[k] += 1;
             }
-            let seeds: Vec<u64> = envs
-                .iter()
-                .map(|&j| maniskill_seed(next_seeds[first + j]))
-                .collect();
-            let mut blob = Vec::with_capacity(envs.len() * a * 4);
-            for &j in &envs {
-                for v in &actions[(first + j) * a..(first + j + 1) * a] {
-                    blob.extend_from_slice(&v.to_le_bytes());
-                }
-            }
-            let header = json!({"cmd": "step", "envs": envs, "next_seeds": seeds});
-            sent.push(Some(self.workers[k].send(&header, &blob).map(|_| envs)));
         }
         let mut out: Vec<Option<Stepped>> = (0..active.len()).map(|_| None).collect();
         let (mut slowest, mut slowest_cpu) = (0.0f64, 0.0f64);
-        for (k, s) in sent.into_iter().enumerate() {
-            let Some(s) = s else {
-                if let Some(p) = &mut self.profile {
-                    p.idle_steps[k] += 1;
-                }
-                continue;
-            };
+        for k in (0..self.workers.len()).filter(|&k| stepping[k]) {
             let first = self.blocks[k].0;
-            let reply = s.and_then(|envs| {
-                let r = self.workers[k].recv()?;
-                Ok((envs, r))
-            });
-            if let (Some(p), Ok((envs, (h, _)))) = (&mut self.profile, &reply) {
-                let busy = busy_s(h, "busy_s");
-                let cpu = busy_s(h, "cpu_s");
-                slowest = slowest.max(busy);
-                slowest_cpu = slowest_cpu.max(cpu);
-                p.busy_s[k] += busy;
-                p.cpu_s[k] += cpu;
-                p.in_step_reset_s[k] += busy_s(h, "reset_s");
-                p.env_steps[k] += envs.len();
-            }
-            let parsed = reply.and_then(|(envs, (h, blob))| {
-                self.parse_step(&h, &blob, envs.len())
-                    .map(|st| (envs, st))
-                    .map_err(|e| CallError::Died(e.to_string()))
-            });
-            match parsed {
-                Ok((envs, stepped)) => {
-                    for (j, st) in envs.into_iter().zip(stepped) {
-                        if st.error.is_some() {
-                            count_survived();
-                        }
-                        out[first + j] = Some(st);
-                    }
-                }
-                Err(e) => {
-                    // Every env of the worker lost its episode: report each as failed and start
-                    // their next episodes on a fresh worker.
-                    let why = e.message().to_string();
-                    self.restart(k, &why)?;
-                    let count = self.blocks[k].1;
-                    let seeds: Vec<u64> = (first..first + count).map(|i| next_seeds[i]).collect();
-                    let obs = self.reset_or_restart(k, &seeds)?;
-                    for (j, next) in obs.into_iter().enumerate() {
-                        count_survived();
-                        out[first + j] = Some(Stepped {
-                            result: failed_step(&self.spec),
-                            next: Some(next),
-                            error: Some(why.clone()),
-                        });
-                    }
-                }
+            let (stepped, busy, cpu) = self.finish_step(k)?;
+            slowest = slowest.max(busy);
+            slowest_cpu = slowest_cpu.max(cpu);
+            for (j, st) in stepped.into_iter().enumerate() {
+                out[first + j] = st;
             }
         }
         if let Some(p) = &mut self.profile {
@@ -430,6 +394,157 @@ impl BatchEnv for WorkerPool {
             p.slowest_cpu_s += slowest_cpu;
         }
         Ok(out)
+    }
+
+    fn groups(&self) -> Vec<Range<usize>> {
+        self.blocks.iter().map(|&(f, c)| f..f + c).collect()
+    }
+
+    fn start_group(
+        &mut self,
+        g: usize,
+        actions: &[f32],
+        active: &[bool],
+        next_seeds: &[u64],
+    ) -> Result<()> {
+        if let Some(e) = self.pending.take() {
+            return Err(SimError::External(format!("reset failed earlier: {e}")));
+        }
+        let count = self.blocks.get(g).map_or(0, |b| b.1);
+        let a = self.spec.action_dim;
+        if count == 0
+            || actions.len() != count * a
+            || active.len() != count
+            || next_seeds.len() != count
+            || self.in_flight[g].is_some()
+        {
+            return Err(SimError::InvalidOption(format!(
+                "group {g} step: {} actions, {} flags, {} seeds for {count} envs{}",
+                actions.len(),
+                active.len(),
+                next_seeds.len(),
+                if self.in_flight.get(g).is_some_and(|f| f.is_some()) {
+                    " (a step is already in flight)"
+                } else {
+                    ""
+                }
+            )));
+        }
+        if let Some(index) = actions.iter().position(|v| !v.is_finite()) {
+            return Err(SimError::NonFiniteAction { index: index % a });
+        }
+        self.send_step(g, actions, active, next_seeds);
+        Ok(())
+    }
+
+    fn finish_group(&mut self, g: usize) -> Result<Vec<Option<Stepped>>> {
+        if self.in_flight.get(g).is_none_or(|f| f.is_none()) {
+            return Err(SimError::InvalidOption(format!(
+                "group {g}: no step in flight"
+            )));
+        }
+        let t0 = Instant::now();
+        let (stepped, _, _) = self.finish_step(g)?;
+        if let Some(p) = &mut self.profile {
+            p.group_steps[g] += 1;
+            p.wait_s[g] += t0.elapsed().as_secs_f64();
+        }
+        Ok(stepped)
+    }
+}
+
+/// A step sent to a worker: the envs of its block it steps (or why sending failed) and the
+/// block's next seeds (a restarted worker resets with them).
+struct InFlight {
+    sent: std::result::Result<Vec<usize>, CallError>,
+    next_seeds: Vec<u64>,
+}
+
+impl WorkerPool {
+    /// Reads and drops the replies of group steps still in flight (a pipelined evaluation
+    /// that stopped at an error), so the next request starts on a clean protocol.
+    fn drain(&mut self) {
+        for k in 0..self.workers.len() {
+            if self.in_flight[k].is_some() {
+                let _ = self.finish_step(k);
+            }
+        }
+    }
+
+    /// Sends worker `k` the step of its active envs (`actions`, `active`, `next_seeds` for
+    /// its block's envs); a send failure is kept for [`Self::finish_step`].
+    fn send_step(&mut self, k: usize, actions: &[f32], active: &[bool], next_seeds: &[u64]) {
+        let a = self.spec.action_dim;
+        let envs: Vec<usize> = (0..active.len()).filter(|&j| active[j]).collect();
+        let seeds: Vec<u64> = envs
+            .iter()
+            .map(|&j| maniskill_seed(next_seeds[j]))
+            .collect();
+        let mut blob = Vec::with_capacity(envs.len() * a * 4);
+        for &j in &envs {
+            for v in &actions[j * a..(j + 1) * a] {
+                blob.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        let header = json!({"cmd": "step", "envs": envs, "next_seeds": seeds});
+        let sent = self.workers[k].send(&header, &blob).map(|_| envs);
+        self.in_flight[k] = Some(InFlight {
+            sent,
+            next_seeds: next_seeds.to_vec(),
+        });
+    }
+
+    /// Reads worker `k`'s reply to the step in flight: one entry per env of its block (None
+    /// where not stepped), with the worker's Python wall and CPU seconds. A worker that died
+    /// or failed is restarted and every env it held reports its episode as failed.
+    fn finish_step(&mut self, k: usize) -> Result<(Vec<Option<Stepped>>, f64, f64)> {
+        let InFlight { sent, next_seeds } = self.in_flight[k].take().expect("a step in flight");
+        let count = self.blocks[k].1;
+        let mut out: Vec<Option<Stepped>> = (0..count).map(|_| None).collect();
+        let reply = sent.and_then(|envs| {
+            let r = self.workers[k].recv()?;
+            Ok((envs, r))
+        });
+        let (mut busy, mut cpu) = (0.0, 0.0);
+        if let (Some(p), Ok((envs, (h, _)))) = (&mut self.profile, &reply) {
+            busy = busy_s(h, "busy_s");
+            cpu = busy_s(h, "cpu_s");
+            p.busy_s[k] += busy;
+            p.cpu_s[k] += cpu;
+            p.in_step_reset_s[k] += busy_s(h, "reset_s");
+            p.env_steps[k] += envs.len();
+        }
+        let parsed = reply.and_then(|(envs, (h, blob))| {
+            self.parse_step(&h, &blob, envs.len())
+                .map(|st| (envs, st))
+                .map_err(|e| CallError::Died(e.to_string()))
+        });
+        match parsed {
+            Ok((envs, stepped)) => {
+                for (j, st) in envs.into_iter().zip(stepped) {
+                    if st.error.is_some() {
+                        count_survived();
+                    }
+                    out[j] = Some(st);
+                }
+            }
+            Err(e) => {
+                // Every env of the worker lost its episode: report each as failed and start
+                // their next episodes on a fresh worker.
+                let why = e.message().to_string();
+                self.restart(k, &why)?;
+                let obs = self.reset_or_restart(k, &next_seeds)?;
+                for (j, next) in obs.into_iter().enumerate() {
+                    count_survived();
+                    out[j] = Some(Stepped {
+                        result: failed_step(&self.spec),
+                        next: Some(next),
+                        error: Some(why.clone()),
+                    });
+                }
+            }
+        }
+        Ok((out, busy, cpu))
     }
 }
 

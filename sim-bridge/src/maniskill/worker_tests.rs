@@ -325,3 +325,101 @@ fn maniskill_dynamic_schedule_is_the_same_for_any_worker_count() {
         }
     }
 }
+
+#[test]
+fn maniskill_pipelined_eval_is_the_same_as_whole_batch_stepping() {
+    if !venv_or_skip("maniskill_pipelined_eval_is_the_same_as_whole_batch_stepping") {
+        return;
+    }
+    // A (random-weight) sta policy through `PolicyRunner`, 5 slots, 11 episodes of at most 6
+    // steps, two evaluations on the same envs, both schedules: in-process (whole batch, one
+    // policy call per step), 1 worker (one group: whole batch) and 2 workers (pipelined: the
+    // policy steps each worker's block as its reply arrives) report the same episodes, bit
+    // for bit (returns compared exactly: every action enters them).
+    use crate::masking::MaskSchedule;
+    use crate::policy_runner::PolicyRunner;
+    use crate::vec_env::{BatchObs, BatchPolicy, Schedule};
+    use crosta_models::{build_policy, Arch, ModelConfig, StepMode};
+    use std::ops::Range;
+
+    /// Counts the calls a runner gets, by kind.
+    struct Counted<'a> {
+        inner: PolicyRunner<'a>,
+        whole: usize,
+        rows: usize,
+    }
+    impl BatchPolicy for Counted<'_> {
+        fn act(&mut self, obs: &BatchObs) -> Vec<f32> {
+            self.whole += 1;
+            BatchPolicy::act(&mut self.inner, obs)
+        }
+        fn steps_rows_alike(&self) -> bool {
+            self.inner.steps_rows_alike()
+        }
+        fn act_rows(&mut self, rows: Range<usize>, obs: &BatchObs) -> Vec<f32> {
+            self.rows += 1;
+            BatchPolicy::act_rows(&mut self.inner, rows, obs)
+        }
+    }
+
+    let id = "maniskill:StackCube-v1";
+    let spec = VecEnv::make(id, &opts(0, 6), 1, 0).unwrap().spec().clone();
+    let cfg = ModelConfig {
+        d_model: 32,
+        n_layers: 1,
+        n_heads: 2,
+        history: 3,
+        ..ModelConfig::small(Arch::Sta)
+    };
+    let p = build_policy(&cfg, &spec, 3).unwrap();
+    type Episode = (usize, u64, usize, u32, bool, Option<String>);
+    let run = |workers: usize, schedule: Schedule| {
+        let mut v = VecEnv::make(id, &opts(workers, 6), 5, 0).unwrap();
+        let (mut episodes, mut calls) = (Vec::<Episode>::new(), (0, 0));
+        for base in [300u64, 400] {
+            v.set_base_seed(base);
+            let runner = PolicyRunner::new(
+                p.as_ref(),
+                5,
+                StepMode::Cached,
+                MaskSchedule::paper(5, base),
+            )
+            .unwrap();
+            let mut policy = Counted {
+                inner: runner,
+                whole: 0,
+                rows: 0,
+            };
+            let stats = v.evaluate_with(&mut policy, 11, schedule).unwrap();
+            assert!(policy.inner.take_error().is_none());
+            calls = (calls.0 + policy.whole, calls.1 + policy.rows);
+            episodes.extend(stats.episodes.iter().map(|e| {
+                (
+                    e.env,
+                    e.seed,
+                    e.len,
+                    e.ret.to_bits(),
+                    e.success,
+                    e.error.clone(),
+                )
+            }));
+        }
+        (episodes, calls)
+    };
+    for schedule in [Schedule::Fixed, Schedule::Dynamic] {
+        let (ep0, calls0) = run(0, schedule);
+        assert_eq!(ep0.len(), 22);
+        assert!(ep0.iter().all(|e| e.5.is_none()), "{ep0:?}");
+        assert_eq!(calls0.1, 0, "in-process: whole-batch steps only");
+        let (ep1, calls1) = run(1, schedule);
+        assert_eq!(calls1.1, 0, "one worker: whole-batch steps only");
+        assert_eq!(ep1, ep0, "{schedule:?}: 1 worker differs from in-process");
+        let (ep2, calls2) = run(2, schedule);
+        assert_eq!(calls2.0, 0, "two workers: pipelined steps only");
+        assert!(calls2.1 > 0);
+        assert_eq!(
+            ep2, ep0,
+            "{schedule:?}: 2 workers (pipelined) differ from in-process"
+        );
+    }
+}
