@@ -54,7 +54,7 @@ pub trait BatchEnv: Send {
     /// [`BatchEnv::finish_group`]) so that the policy runs for one group while the others
     /// simulate.
     fn groups(&self) -> Vec<Range<usize>> {
-        vec![0..self.len()]
+        std::iter::once(0..self.len()).collect()
     }
 
     /// Starts a step of group `g`'s envs without waiting for it: `actions`, `active`,
