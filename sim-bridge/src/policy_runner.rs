@@ -443,7 +443,9 @@ mod tests {
             proprio: (0..n * p).map(|_| rng.range(-1.0, 1.0)).collect(),
             extero: (0..n * e).map(|_| rng.range(-1.0, 1.0)).collect(),
             rgb: vec![],
-            episode_start: (0..n).map(|i| t == 0 || (t + i).is_multiple_of(7)).collect(),
+            episode_start: (0..n)
+                .map(|i| t == 0 || (t + i).is_multiple_of(7))
+                .collect(),
         }
     }
 
