@@ -16,7 +16,7 @@ use crate::ops::amx::{self, bf16_round, AmxWeights};
 use crate::ops::packed::{panel_gemm, PackedMatrix, NR};
 use crate::threads::{in_worker, num_threads};
 use crate::Tensor;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
 
 /// Depth of one cache block (a 32-column panel slice is then 32 KiB).
 const KC: usize = 256;
@@ -29,9 +29,57 @@ const GROUP: usize = 4;
 /// streams, while the small config's 128-wide layers lost 2× to fork-join waits (ManiSkill
 /// rollout, sta-small B = 1: 1260 µs per step on 2 threads vs 671 µs sequential).
 const PAR_MIN_WEIGHTS: usize = 1 << 18;
-/// Rows from which a bf16 / int8 panel slice is widened to f32 once per cache block (then the
-/// f32 kernel) rather than in registers by every 6-row block.
+/// Rows from which a bf16 / int8 panel slice is widened to f32 (then the f32 kernel) rather
+/// than in registers by every 6-row block, where the path widens at all ([`Widen`]).
 const WIDEN_MIN_ROWS: usize = 24;
+
+/// How bf16 / int8 weights reach the f32 FMAs on many rows (≥ [`WIDEN_MIN_ROWS`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+enum Widen {
+    /// This path's default: `Registers` on AVX2, `Block` on AVX-512 and the portable loops.
+    Auto = 0,
+    /// In registers by the generic microkernel, at every row count. On the AMD EPYC (Zen 3)
+    /// this was 1.5–6% faster than f32 on the paper-width shapes (512 and 2048 deep, 8–1024
+    /// rows, one thread) while both widened copies below were 1–5% slower (session 12,
+    /// `widen_switch_rates`): half / a quarter of the bytes keep a 256-deep slice in L1.
+    Registers = 1,
+    /// Each `KC × NR` slice widened once per `MC`-row block into L1 (the path since session 9;
+    /// measured on the Ice Lake Xeon's AVX-512 path).
+    Block = 2,
+    /// Each depth slice of a panel group widened once for all row blocks
+    /// ([`PackedLinear::group_widened`]); on Zen 3 no faster than `Block` (session 12).
+    Once = 3,
+}
+
+/// The widening in use (`Auto` until a test or `CROSTA_WIDEN` sets it); read via [`widen`].
+static WIDEN: AtomicU8 = AtomicU8::new(Widen::Auto as u8);
+
+/// The widening for `isa`: `CROSTA_WIDEN=registers|block|once` (read once; an A/B switch for
+/// timings), else the path's default.
+fn widen(isa: Isa) -> Widen {
+    static INIT: std::sync::Once = std::sync::Once::new();
+    INIT.call_once(|| {
+        let w = match std::env::var("CROSTA_WIDEN").as_deref() {
+            Ok("registers") => Widen::Registers,
+            Ok("block") => Widen::Block,
+            Ok("once") => Widen::Once,
+            _ => return,
+        };
+        WIDEN.store(w as u8, Ordering::Relaxed);
+    });
+    match WIDEN.load(Ordering::Relaxed) {
+        1 => Widen::Registers,
+        2 => Widen::Block,
+        3 => Widen::Once,
+        _ if isa == Isa::Avx2 => Widen::Registers,
+        _ => Widen::Block,
+    }
+}
+
+/// Held by the tests that set [`WIDEN`] (one at a time).
+#[cfg(test)]
+static WIDEN_SWITCHES: std::sync::Mutex<()> = std::sync::Mutex::new(());
 /// Rows from which the input is copied at a padded stride ([`padded_stride`]) first.
 const PAD_MIN_ROWS: usize = 24;
 /// Whether many-row inputs get the padded copy (crate-private switch for A/B timings).
@@ -430,15 +478,126 @@ impl PackedLinear {
         accumulate: bool,
     ) {
         let isa = vector_isa();
+        let reduced = matches!(self.w, Panels::Bf16(_) | Panels::Int8 { .. });
+        let mode = if reduced {
+            widen(isa)
+        } else {
+            Widen::Registers
+        };
+        let widen_once = mode == Widen::Once
+            && rows >= WIDEN_MIN_ROWS
+            && self.in_f > 0
+            && !(accumulate && act != Epilogue::None);
         // Panel groups outermost: a group's weights (≤ 256 KiB) are read from memory once and
         // stay in L2 while every row block passes over them (the weights of a policy step do
         // not fit in cache, the activations do).
         for g0 in (lo..hi).step_by(GROUP) {
             let g1 = (g0 + GROUP).min(hi);
+            if widen_once {
+                self.group_widened(x, lda, rows, y, ldy, g0, g1, act, accumulate, isa);
+                continue;
+            }
             for i0 in (0..rows).step_by(MC) {
                 let mc = MC.min(rows - i0);
-                self.block(x, lda, i0, mc, y, ldy, g0, g1, act, accumulate, isa);
+                self.block(x, lda, i0, mc, y, ldy, g0, g1, act, accumulate, isa, mode);
             }
+        }
+    }
+
+    /// All rows × panels `g0..g1` of a bf16 / int8 product on many rows: per depth slice, the
+    /// group's panel slices are widened to f32 once (`GROUP × KC × NR` floats, 128 KiB: in
+    /// L2) and every row block runs the f32 kernel over them, so the widening is paid once
+    /// per weight rather than once per row block (a B = 64 step has 4–8 blocks of `MC` rows);
+    /// then the epilogue. Not for an activation with accumulate (`block` keeps old values).
+    ///
+    /// # Safety
+    /// As [`Self::columns`]; the weight is bf16 or int8 panels and `in > 0`.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn group_widened(
+        &self,
+        x: SendPtr<*const f32>,
+        lda: usize,
+        rows: usize,
+        y: SendPtr<*mut f32>,
+        ldy: usize,
+        g0: usize,
+        g1: usize,
+        act: Epilogue,
+        accumulate: bool,
+        isa: Isa,
+    ) {
+        let (n, k) = (self.out_features(), self.in_features());
+        WIDE.with(|buf| {
+            let mut buf = buf.borrow_mut();
+            buf.resize(GROUP * KC * NR, 0.0);
+            for k0 in (0..k).step_by(KC) {
+                let kc = KC.min(k - k0);
+                for pnl in g0..g1 {
+                    let (c0, off) = (pnl * NR, pnl * k * NR + k0 * NR);
+                    let dst = &mut buf[(pnl - g0) * KC * NR..][..kc * NR];
+                    match &self.w {
+                        Panels::Bf16(w) => widen_bf16(&w[off..off + kc * NR], dst),
+                        Panels::Int8 { q, scales } => {
+                            widen_int8(&q[off..off + kc * NR], &scales[c0..c0 + NR], dst)
+                        }
+                        _ => unreachable!("group_widened takes bf16 / int8 panels"),
+                    }
+                }
+                let acc = accumulate || k0 > 0;
+                for i0 in (0..rows).step_by(MC) {
+                    let mc = MC.min(rows - i0);
+                    let xa = x.0.add(i0 * lda + k0);
+                    for pnl in g0..g1 {
+                        let c0 = pnl * NR;
+                        let (ya, bp) = (
+                            y.0.add(i0 * ldy + c0),
+                            buf.as_ptr().add((pnl - g0) * KC * NR),
+                        );
+                        #[cfg(target_arch = "x86_64")]
+                        if isa == Isa::Avx512 && generic512() {
+                            crate::cpu::avx512::panel(
+                                crate::cpu::avx512::F32,
+                                xa,
+                                lda,
+                                mc,
+                                kc,
+                                bp,
+                                NR,
+                                NR,
+                                NR.min(n - c0),
+                                ya,
+                                ldy,
+                                acc,
+                                false,
+                            );
+                            continue;
+                        }
+                        panel_gemm(
+                            isa,
+                            xa,
+                            lda,
+                            mc,
+                            kc,
+                            bp,
+                            NR,
+                            NR.min(n - c0),
+                            true,
+                            ya,
+                            ldy,
+                            acc,
+                        );
+                    }
+                }
+            }
+        });
+        let (j0, j1) = (g0 * NR, (g1 * NR).min(n));
+        let bias = self.bias.as_deref().map_or(&[][..], |b| &b[j0..j1]);
+        if bias.is_empty() && act == Epilogue::None {
+            return;
+        }
+        for i in 0..rows {
+            let row = std::slice::from_raw_parts_mut(y.0.add(i * ldy + j0), j1 - j0);
+            epilogue_row(row, bias, &[], act);
         }
     }
 
@@ -460,6 +619,7 @@ impl PackedLinear {
         act: Epilogue,
         accumulate: bool,
         isa: Isa,
+        mode: Widen,
     ) {
         let (n, k) = (self.out_features(), self.in_features());
         let (j0, j1) = (g0 * NR, (g1 * NR).min(n));
@@ -523,7 +683,9 @@ impl PackedLinear {
                     // Many rows: widen the slice once into L1 and run the f32 kernel over
                     // all of them (in-register widening per 6-row block costs vector ops
                     // that compete with the FMAs once the product is compute-bound).
-                    Panels::Int8 { .. } | Panels::Bf16(_) if mc >= WIDEN_MIN_ROWS => {
+                    Panels::Int8 { .. } | Panels::Bf16(_)
+                        if mc >= WIDEN_MIN_ROWS && mode != Widen::Registers =>
+                    {
                         WIDE.with(|buf| {
                             let mut buf = buf.borrow_mut();
                             buf.resize(KC * NR, 0.0);
@@ -1059,6 +1221,65 @@ mod tests {
         }
     }
 
+    /// bf16 / int8 on many rows (several `MC` row blocks, depth over `KC`, ragged columns and
+    /// rows): the three widening strategies (in registers per row block, once per row block,
+    /// once per panel group for all row blocks) each equal the f64 oracle of the layer's own
+    /// weights, with bias, GELU, residual accumulate (both with and without an activation) and
+    /// a wider output stride. Run under `CROSTA_ISA=scalar|avx2|…` for each kernel path.
+    #[test]
+    fn reduced_precision_many_rows_every_widening() {
+        let _guard = WIDEN_SWITCHES.lock().unwrap_or_else(|e| e.into_inner());
+        let _ = widen(Isa::Scalar); // the environment's switch is read before the test's own
+        let mut rng = Rng::new(29);
+        for &(rows, k, n) in &[
+            (24, 40, 33),
+            (145, 257, 70),
+            (300, 520, 161),
+            (433, 129, 97),
+        ] {
+            let x = normal_tensor(&mut rng, &[rows, k], 0.0, 1.0);
+            let w = normal_tensor(&mut rng, &[n, k], 0.0, 0.1);
+            let b = normal_tensor(&mut rng, &[n], 0.0, 1.0);
+            let f = PackedLinear::new(&w, Some(&b));
+            for lin in [f.to_bf16_panels(), f.to_int8()] {
+                let wq = Tensor::from_vec(lin.weight_rows(), &[n, k]);
+                let tol = 1e-4 * (k as f64).sqrt();
+                for (act, acc) in [
+                    (Epilogue::None, false),
+                    (Epilogue::Gelu, false),
+                    (Epilogue::None, true),
+                    (Epilogue::Gelu, true),
+                ] {
+                    let want = naive(&x, &wq, Some(&b), act);
+                    let ldy = n + 3;
+                    let old: Vec<f32> = (0..rows * ldy).map(|i| (i % 7) as f32 * 0.25).collect();
+                    for mode in [Widen::Registers, Widen::Block, Widen::Once] {
+                        WIDEN.store(mode as u8, Ordering::Relaxed);
+                        let mut y = old.clone();
+                        lin.forward_into(x.data(), rows, &mut y, ldy, act, acc);
+                        for i in 0..rows {
+                            for j in 0..ldy {
+                                let (g, o) = (y[i * ldy + j] as f64, old[i * ldy + j] as f64);
+                                let e = if j >= n {
+                                    o
+                                } else {
+                                    want[i * n + j] + if acc { o } else { 0.0 }
+                                };
+                                assert!(
+                                    (g - e).abs() <= tol,
+                                    "{} {rows}x{k}x{n} {act:?} acc {acc} {mode:?} [{}] ({i},{j}) {g} vs {e}",
+                                    if lin.is_int8() { "int8" } else { "bf16" },
+                                    crate::cpu::isa_name()
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        WIDEN.store(Widen::Auto as u8, Ordering::Relaxed);
+    }
+
     /// AMX: equals the f64 product of the bf16-rounded input and weight, with bias, GELU,
     /// residual accumulate and a wider output stride, on shapes with remainders and one large
     /// enough to split over threads (skipped where AMX is unavailable).
@@ -1274,6 +1495,88 @@ mod cpu_rates {
                     100.0 * rate(c[1]) / peak,
                 );
             }
+        }
+    }
+
+    /// Where the bf16 / int8 products should switch from in-register widening to widening
+    /// each panel slice once: time over f32's (median and quartiles of 11 interleaved rounds,
+    /// ≈ 1 GFLOP each) for rising row counts on a paper-config (512 → 1536) and a
+    /// small-config (128 → 384) shape, both strategies; then, on B = 64 shapes, in registers vs
+    /// once per row block (before session 12) vs once per panel group (no assertions). Wall time,
+    /// so run it on one thread of a quiet machine (process CPU time ticks at 4 ms on some VMs):
+    /// `RAYON_NUM_THREADS=1 cargo test --release -p crosta-core widen_switch_rates -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn widen_switch_rates() {
+        let _guard = WIDEN_SWITCHES.lock().unwrap_or_else(|e| e.into_inner());
+        let _ = widen(Isa::Scalar);
+        eprintln!("[{}]", crate::cpu::isa_name());
+        let mut rng = Rng::new(4);
+        // (rows, in, out, modes): modes (row threshold, once); f32 timed beside each.
+        let regs_vs_wide: &[Widen] = &[Widen::Registers, Widen::Block];
+        let all_three: &[Widen] = &[Widen::Registers, Widen::Block, Widen::Once];
+        let mut cases = Vec::new();
+        for &(k, n) in &[(512usize, 1536usize), (128, 384)] {
+            for rows in [8usize, 16, 24, 48, 96, 192] {
+                cases.push((rows, k, n, regs_vs_wide));
+            }
+        }
+        for &(rows, k, n) in &[
+            (512usize, 512usize, 1536usize),
+            (512, 2048, 512),
+            (1024, 512, 1536),
+            (512, 128, 384),
+            (512, 512, 128),
+        ] {
+            cases.push((rows, k, n, all_three));
+        }
+        for (rows, k, n, modes) in cases {
+            let x = normal_tensor(&mut rng, &[rows, k], 0.0, 1.0);
+            let w = normal_tensor(&mut rng, &[n, k], 0.0, 0.1);
+            let f = PackedLinear::new(&w, None);
+            let lins = [f.to_bf16_panels(), f.to_int8(), f];
+            let mut y = vec![0.0f32; rows * n];
+            // ≈ 1 GFLOP per measurement (10–20 ms on this class of machine).
+            let reps = (1e9 / (2 * rows * k * n) as f64).ceil() as usize;
+            // ratio[mode][format] per round: CPU time over f32's in the same slot.
+            let mut ratio = vec![[Vec::new(), Vec::new()]; modes.len()];
+            let mut f32_ns = Vec::new();
+            for _round in 0..11 {
+                for (mi, &mode) in modes.iter().enumerate() {
+                    WIDEN.store(mode as u8, Ordering::Relaxed);
+                    let mut ns = [0u64; 3];
+                    for (li, l) in lins.iter().enumerate() {
+                        let t0 = std::time::Instant::now();
+                        for _ in 0..reps {
+                            l.forward_into(x.data(), rows, &mut y, n, Epilogue::None, false);
+                        }
+                        ns[li] = t0.elapsed().as_nanos() as u64;
+                    }
+                    f32_ns.push(ns[2] as f64);
+                    for li in 0..2 {
+                        ratio[mi][li].push(ns[li] as f64 / ns[2] as f64);
+                    }
+                }
+            }
+            WIDEN.store(Widen::Auto as u8, Ordering::Relaxed);
+            let med = |v: &mut Vec<f64>| {
+                v.sort_by(|a, b| a.total_cmp(b));
+                (v[v.len() / 2], v[v.len() / 4], v[3 * v.len() / 4])
+            };
+            let flops = 2.0 * (rows * k * n * reps) as f64;
+            let mut line = format!(
+                "{rows}x{k}x{n}: f32 {:.1} GFLOP/s",
+                flops / med(&mut f32_ns).0
+            );
+            for (mi, &mode) in modes.iter().enumerate() {
+                let name = format!("{mode:?}");
+                let (b, bl, bh) = med(&mut ratio[mi][0]);
+                let (i, il, ih) = med(&mut ratio[mi][1]);
+                line += &format!(
+                    "  | {name}: time / f32 bf16 {b:.3} [{bl:.3}–{bh:.3}] int8 {i:.3} [{il:.3}–{ih:.3}]"
+                );
+            }
+            eprintln!("{line}");
         }
     }
 }
