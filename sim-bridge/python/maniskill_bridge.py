@@ -9,6 +9,7 @@ cross as one uint8 array, cameras in sorted name order, each [H, W, 3] row-major
 """
 
 import ctypes
+import functools
 import os
 import site
 import sys
@@ -41,6 +42,25 @@ def activate_venv(site_packages, vulkan_dir):
     return "%d.%d.%d" % sys.version_info[:3]
 
 
+def without_autograd(fn):
+    """`fn` run under `torch.inference_mode()`. ManiSkill keeps its state in torch tensors and
+    updates them with many tiny ops; autograd's bookkeeping on each (version counters, grad
+    metadata) is ~17% of a physx_cpu StackCube-v1 step (2.8 -> 2.3 ms of CPU, 2-core AMD EPYC),
+    and nothing here ever differentiates. Observations are bit-identical either way. Every entry
+    point crosta calls (the bridges' methods, the experts through `make_expert`, the trajectory
+    import) is wrapped, so no tensor made outside the mode is updated in place inside it, or the
+    other way round (torch refuses both)."""
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        import torch
+
+        with torch.inference_mode():
+            return fn(*args, **kwargs)
+
+    return run
+
+
 def _leaves(d, prefix=""):
     """(path, value) leaves of a nested dict in sorted key order."""
     out = []
@@ -70,6 +90,10 @@ class Bridge:
     """One ManiSkill env (num_envs = 1, physx_cpu, render_backend cpu, state_dict obs, plus
     RGB cameras of image_size x image_size pixels when image_size is given)."""
 
+    # How every call into the env is run; the experts wrap their methods with it too.
+    guard = staticmethod(without_autograd)
+
+    @without_autograd
     def __init__(self, env_id, control_mode, max_episode_steps, image_size=None):
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers the tasks)
@@ -172,6 +196,7 @@ class Bridge:
             return None
         return np.ascontiguousarray(np.concatenate([self._rgb(obs, n).reshape(-1) for n in self.camera_names]))
 
+    @without_autograd
     def reset(self, seed, fresh_scene=False):
         """(state float32 array, images uint8 array or None). With `fresh_scene` the scene is
         rebuilt first (ManiSkill's `reconfigure`), so the episode does not depend on what the
@@ -180,6 +205,7 @@ class Bridge:
         obs, _ = self.env.reset(seed=int(seed), options=options)
         return self.flatten(obs), self.images(obs)
 
+    @without_autograd
     def step(self, action_bytes):
         """Step with float32 bytes; returns (obs, reward, terminated, truncated, success,
         elapsed_steps, holding, images or None)."""
@@ -211,6 +237,7 @@ class Bridge:
             self.images(obs),
         )
 
+    @without_autograd
     def close(self):
         self.env.close()
 
@@ -259,6 +286,7 @@ class BatchBridge:
     alone, with its own seed (one reset call per ended episode, not per step).
     """
 
+    @without_autograd
     def __init__(self, env_id, control_mode, max_episode_steps, num_envs, sim_backend):
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers the tasks)
@@ -311,6 +339,7 @@ class BatchBridge:
         obs, _ = self.env.reset(seed=[int(seed)], options={"env_idx": idx})
         return obs
 
+    @without_autograd
     def reset(self, seeds):
         """Resets env i with seeds[i] (each alone, see the class doc); [n, S] float32."""
         obs = None
@@ -318,6 +347,7 @@ class BatchBridge:
             obs = self._reset_one(i, s)
         return self._flatten(obs)
 
+    @without_autograd
     def step(self, action_bytes, next_seeds):
         """Steps every env with float32 bytes [n, A]; resets each env whose episode ended with
         next_seeds[i]. Returns (obs [n, S] after the step, reset rows [k, S] (the first
@@ -360,6 +390,7 @@ class BatchBridge:
             holding,
         )
 
+    @without_autograd
     def close(self):
         self.env.close()
 
@@ -404,6 +435,7 @@ def _batch(x):
     return np.asarray(x)[None]
 
 
+@without_autograd
 def import_episode(bridge, h5_path, index):
     """Episode `index` of a trajectory file as (seed, success, obs[T, P+E], actions[T, A]):
     the env is reset with the episode's seed (scene randomization, e.g. PegInsertionSide's peg

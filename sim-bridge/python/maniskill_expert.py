@@ -528,6 +528,19 @@ EXPERTS = {
 }
 
 
+class _Guarded:
+    """An expert whose methods run the way the bridge runs its env (`guard`: `Bridge.guard`,
+    i.e. `without_autograd`), so the env's tensors are only ever touched in one torch mode."""
+
+    def __init__(self, expert, guard):
+        self._expert = expert
+        self._guard = guard
+
+    def __getattr__(self, name):
+        v = getattr(self._expert, name)
+        return self._guard(v) if callable(v) else v
+
+
 def make_expert(bridge):
     """The expert for the env a maniskill_bridge.Bridge wraps (KeyError names the known ids)."""
     env_id = bridge.env_id
@@ -535,7 +548,8 @@ def make_expert(bridge):
         raise KeyError(
             "no crosta expert for ManiSkill task %r (have: %s)" % (env_id, ", ".join(sorted(EXPERTS)))
         )
-    return EXPERTS[env_id](bridge.env)
+    guard = bridge.guard
+    return _Guarded(guard(lambda: EXPERTS[env_id](bridge.env))(), guard)
 
 
 def record_h5(env_id, out_dir, name, episodes, seed, max_steps):
