@@ -2,16 +2,41 @@
 //! Kernels called from inside a rayon worker run sequentially so threads do not multiply.
 
 use faer::Par;
+use std::cell::Cell;
+
+thread_local! {
+    /// Set on the calling thread while [`serial`] runs.
+    static SERIAL: Cell<bool> = const { Cell::new(false) };
+}
 
 /// Number of threads the global pool uses (honours `RAYON_NUM_THREADS`).
 pub fn num_threads() -> usize {
     rayon::current_num_threads()
 }
 
-/// True when called from inside a rayon worker or a team section (`crate::team`); kernels
-/// must then not spawn more work.
+/// True when called from inside a rayon worker, a team section (`crate::team`) or [`serial`];
+/// kernels must then not spawn more work.
 pub fn in_worker() -> bool {
-    rayon::current_thread_index().is_some() || crate::team::in_section()
+    rayon::current_thread_index().is_some() || crate::team::in_section() || SERIAL.with(|c| c.get())
+}
+
+/// Runs `f` with every kernel it calls kept on this thread (no rayon jobs, no team section),
+/// as inside a worker. For a caller that knows the other cores are busy with other processes:
+/// a pipelined evaluation's policy steps while ManiSkill worker processes simulate on every
+/// core, where fork-join waits on helpers the OS has not scheduled (2-core AMD EPYC: the
+/// sta-small policy took 10.5 ms per batch step of 8 envs with 2 threads there, 2.3 ms on one).
+/// Results are the same wherever a kernel splits its work by rows or columns, as the step
+/// linears of a pipelined evaluation do (`rows_are_stepped_alike_whole_or_by_blocks` in
+/// crosta-sim checks their blocks under `serial` against the whole batch with threads).
+pub fn serial<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            SERIAL.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(SERIAL.with(|c| c.replace(true)));
+    f()
 }
 
 /// The faer parallelism for a kernel doing about `flops` floating-point operations:
@@ -55,6 +80,21 @@ pub fn init_threads_flushing_denormals() -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn serial_keeps_kernels_on_the_calling_thread_and_restores_after() {
+        assert!(!in_worker(), "the test thread is no worker");
+        let nested = serial(|| {
+            assert!(in_worker());
+            assert!(matches!(par_for(usize::MAX, 0), Par::Seq));
+            serial(in_worker)
+        });
+        assert!(nested);
+        assert!(!in_worker(), "restored after serial");
+        let caught = std::panic::catch_unwind(|| serial(|| panic!("inside")));
+        assert!(caught.is_err());
+        assert!(!in_worker(), "restored after a panic inside serial");
+    }
 
     #[test]
     fn flushed_threads_turn_subnormal_results_into_zero() {

@@ -48,13 +48,19 @@ pub trait BatchEnv: Send {
         active: &[bool],
         next_seeds: &[u64],
     ) -> Result<Vec<Option<Stepped>>>;
-    /// The envs in groups that simulate concurrently (one per worker process): contiguous
+    /// The envs in groups that simulate concurrently (the worker pool: two per worker): contiguous
     /// ranges covering `0..len` in order. Default: one group. With several, `VecEnv`'s
     /// evaluation steps each group on its own ([`BatchEnv::start_group`] /
     /// [`BatchEnv::finish_group`]) so that the policy runs for one group while the others
     /// simulate.
     fn groups(&self) -> Vec<Range<usize>> {
         std::iter::once(0..self.len()).collect()
+    }
+
+    /// Processes besides this one that simulate these envs (worker processes; 0 in-process).
+    /// A pipelined evaluation steps its policy on one thread when they leave it no spare core.
+    fn sim_processes(&self) -> usize {
+        0
     }
 
     /// Starts a step of group `g`'s envs without waiting for it: `actions`, `active`,

@@ -501,8 +501,13 @@ mod tests {
                         let o = obs_at(&spec, n, t, &mut rng);
                         let a = whole.act(&o).unwrap();
                         let mut b = vec![];
+                        // Blocks on one thread (as a pipelined evaluation steps them while
+                        // its workers simulate), the whole batch with the thread pool.
                         for r in blocks.iter().rev() {
-                            let mut x = split.act_rows(r.clone(), &rows(&o, r.clone())).unwrap();
+                            let mut x = crosta_core::threads::serial(|| {
+                                split.act_rows(r.clone(), &rows(&o, r.clone()))
+                            })
+                            .unwrap();
                             x.extend(b);
                             b = x;
                         }

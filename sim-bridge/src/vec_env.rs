@@ -490,6 +490,9 @@ impl VecEnv {
             }
         } else {
             let a = self.spec.action_dim;
+            // With the worker processes on every core, the policy's fork-join only waits for
+            // descheduled helpers: it steps on this thread alone (`threads::serial`).
+            let serial = self.envs.sim_processes() + 1 >= crosta_core::threads::num_threads();
             // Starts group g's next step: its seeds, or None when none of its envs is active.
             let mut start = |v: &mut Self, g: usize, rule: &dyn SlotRule| -> Result<_> {
                 let rows = groups[g].clone();
@@ -498,7 +501,12 @@ impl VecEnv {
                     return Ok(None);
                 }
                 let seeds: Vec<u64> = rows.clone().map(|i| rule.next_seed(v, i)).collect();
-                let actions = policy.act_rows(rows.clone(), &v.batch_obs_rows(rows.clone()));
+                let obs = v.batch_obs_rows(rows.clone());
+                let actions = if serial {
+                    crosta_core::threads::serial(|| policy.act_rows(rows.clone(), &obs))
+                } else {
+                    policy.act_rows(rows.clone(), &obs)
+                };
                 if actions.len() != rows.len() * a {
                     return Err(SimError::BatchSize {
                         expected: rows.len() * a,

@@ -3,6 +3,14 @@
 //! every worker (its envs' actions as one float32 buffer) before reading any reply, so the
 //! workers simulate in parallel; each reply carries its envs' observations as one buffer.
 //!
+//! Each worker's block is stepped as two **halves** (one when it holds a single env), each a
+//! group of the pipelined evaluation (`BatchEnv::groups`): a worker gets the step of its second
+//! half queued behind the first, so while crosta's policy steps the first half's envs, the
+//! worker simulates the second half, and the first half's next step is queued before the
+//! second is done. The worker is never idle waiting for the policy (with one group per worker
+//! it was, for the policy's share of every step: the step's critical path was simulation plus
+//! policy). Replies come back in the order the halves were sent; `finish_group` checks that.
+//!
 //! Faults: an exception in one env's step fails that env's episode (the worker rebuilds the
 //! env, the traceback's last lines travel with the episode); a worker that dies or fails a
 //! whole command is restarted and every env it held reports its episode as failed with how the
@@ -22,6 +30,7 @@ use crate::error::{Result, SimError};
 use crate::registry::EnvOptions;
 use crosta_core::EnvSpec;
 use serde_json::json;
+use std::collections::VecDeque;
 use std::ops::Range;
 use std::time::{Duration, Instant};
 
@@ -60,6 +69,16 @@ pub struct WorkerPool {
     workers: Vec<Worker>,
     /// `(first env, env count)` of each worker.
     blocks: Vec<(usize, usize)>,
+    /// The halves the workers' blocks are stepped in, in env order.
+    parts: Vec<Part>,
+    /// Per worker, the parts whose steps it was sent and has not answered, oldest first.
+    queued: Vec<VecDeque<usize>>,
+    /// Per part, the next seeds its last step was sent with (a restarted worker resets the part's
+    /// envs with them).
+    last_seeds: Vec<Vec<u64>>,
+    /// Per part whose worker died while the part was not the one being read: why, and its envs'
+    /// first observations on the restarted worker; its next step reports each env failed.
+    lost: Vec<Option<(String, Vec<Observation>)>>,
     spec: EnvSpec,
     /// Why the last reset failed, returned by the next step.
     pending: Option<String>,
@@ -67,8 +86,37 @@ pub struct WorkerPool {
     timeout: Option<Duration>,
     /// Time accounting (`CROSTA_WORKER_PROFILE`).
     profile: Option<Profile>,
-    /// Each worker's step sent and not yet read.
+    /// Each part's step sent and not yet read.
     in_flight: Vec<Option<InFlight>>,
+}
+
+/// A half of a worker's block: `count` envs from env `first` (of the pool), which are the
+/// worker's envs `offset..offset + count`.
+#[derive(Clone, Copy, Debug)]
+struct Part {
+    worker: usize,
+    first: usize,
+    offset: usize,
+    count: usize,
+}
+
+/// Splits each worker's `(first, count)` block in two halves (one part for a single env).
+fn halves(blocks: &[(usize, usize)]) -> Vec<Part> {
+    let mut parts = vec![];
+    for (worker, &(first, count)) in blocks.iter().enumerate() {
+        let cut = count.div_ceil(2);
+        for (offset, n) in [(0, cut), (cut, count - cut)] {
+            if n > 0 {
+                parts.push(Part {
+                    worker,
+                    first: first + offset,
+                    offset,
+                    count: n,
+                });
+            }
+        }
+    }
+    parts
 }
 
 /// Where a pool's time went (printed when the pool is dropped).
@@ -186,15 +234,20 @@ impl WorkerPool {
                 wait_s: vec![0.0; w],
                 ..Profile::default()
             });
+        let parts = halves(&blocks);
         Ok(WorkerPool {
             cfg,
             workers,
+            queued: vec![VecDeque::new(); w],
+            last_seeds: parts.iter().map(|p| vec![0; p.count]).collect(),
+            lost: parts.iter().map(|_| None).collect(),
+            in_flight: parts.iter().map(|_| None).collect(),
+            parts,
             blocks,
             spec,
             pending: None,
             timeout: None,
             profile,
-            in_flight: (0..w).map(|_| None).collect(),
         })
     }
 
@@ -228,6 +281,7 @@ impl WorkerPool {
         if let Some(t) = self.timeout {
             self.workers[k].set_timeout(t);
         }
+        self.queued[k].clear();
         Ok(())
     }
 
@@ -319,6 +373,10 @@ impl BatchEnv for WorkerPool {
         self.drain();
         let t0 = Instant::now();
         self.pending = None;
+        for (g, part) in self.parts.iter().enumerate() {
+            self.lost[g] = None;
+            self.last_seeds[g] = seeds[part.first..part.first + part.count].to_vec();
+        }
         let mut out = Vec::with_capacity(seeds.len());
         // Send to every worker first, then read: the workers reset in parallel.
         let sent: Vec<_> = (0..self.workers.len())
@@ -359,34 +417,42 @@ impl BatchEnv for WorkerPool {
         if let Some(index) = actions.iter().position(|v| !v.is_finite()) {
             return Err(SimError::NonFiniteAction { index: index % a });
         }
-        // Send to every worker first, then read: the workers simulate in parallel.
-        let mut stepping = vec![false; self.workers.len()];
-        for (k, stepping) in stepping.iter_mut().enumerate() {
-            let (first, count) = self.blocks[k];
+        // Send every part to its worker first, then read: the workers simulate in parallel.
+        let mut stepping = vec![false; self.parts.len()];
+        for (g, stepping) in stepping.iter_mut().enumerate() {
+            let Part { first, count, .. } = self.parts[g];
             let r = first..first + count;
             if active[r.clone()].contains(&true) {
                 self.send_step(
-                    k,
+                    g,
                     &actions[first * a..(first + count) * a],
                     &active[r.clone()],
                     &next_seeds[r],
                 );
                 *stepping = true;
-            } else if let Some(p) = &mut self.profile {
-                p.idle_steps[k] += 1;
+            }
+        }
+        if let Some(p) = &mut self.profile {
+            for k in 0..self.workers.len() {
+                if !(0..self.parts.len()).any(|g| stepping[g] && self.parts[g].worker == k) {
+                    p.idle_steps[k] += 1;
+                }
             }
         }
         let mut out: Vec<Option<Stepped>> = (0..active.len()).map(|_| None).collect();
-        let (mut slowest, mut slowest_cpu) = (0.0f64, 0.0f64);
-        for k in (0..self.workers.len()).filter(|&k| stepping[k]) {
-            let first = self.blocks[k].0;
-            let (stepped, busy, cpu) = self.finish_step(k)?;
-            slowest = slowest.max(busy);
-            slowest_cpu = slowest_cpu.max(cpu);
+        // A worker's Python time: the sum over its parts.
+        let mut busy_cpu = vec![(0.0f64, 0.0f64); self.workers.len()];
+        for g in (0..self.parts.len()).filter(|&g| stepping[g]) {
+            let Part { worker, first, .. } = self.parts[g];
+            let (stepped, busy, cpu) = self.finish_step(g)?;
+            busy_cpu[worker].0 += busy;
+            busy_cpu[worker].1 += cpu;
             for (j, st) in stepped.into_iter().enumerate() {
                 out[first + j] = st;
             }
         }
+        let slowest = busy_cpu.iter().map(|b| b.0).fold(0.0, f64::max);
+        let slowest_cpu = busy_cpu.iter().map(|b| b.1).fold(0.0, f64::max);
         if let Some(p) = &mut self.profile {
             p.steps += 1;
             p.step_s += t0.elapsed().as_secs_f64();
@@ -396,8 +462,15 @@ impl BatchEnv for WorkerPool {
         Ok(out)
     }
 
+    fn sim_processes(&self) -> usize {
+        self.workers.len()
+    }
+
     fn groups(&self) -> Vec<Range<usize>> {
-        self.blocks.iter().map(|&(f, c)| f..f + c).collect()
+        self.parts
+            .iter()
+            .map(|p| p.first..p.first + p.count)
+            .collect()
     }
 
     fn start_group(
@@ -410,7 +483,7 @@ impl BatchEnv for WorkerPool {
         if let Some(e) = self.pending.take() {
             return Err(SimError::External(format!("reset failed earlier: {e}")));
         }
-        let count = self.blocks.get(g).map_or(0, |b| b.1);
+        let count = self.parts.get(g).map_or(0, |p| p.count);
         let a = self.spec.action_dim;
         if count == 0
             || actions.len() != count * a
@@ -445,37 +518,51 @@ impl BatchEnv for WorkerPool {
         }
         let t0 = Instant::now();
         let (stepped, _, _) = self.finish_step(g)?;
+        let k = self.parts[g].worker;
         if let Some(p) = &mut self.profile {
-            p.group_steps[g] += 1;
-            p.wait_s[g] += t0.elapsed().as_secs_f64();
+            p.group_steps[k] += 1;
+            p.wait_s[k] += t0.elapsed().as_secs_f64();
         }
         Ok(stepped)
     }
 }
 
-/// A step sent to a worker: the envs of its block it steps (or why sending failed) and the
-/// block's next seeds (a restarted worker resets with them).
+/// A part's step sent to its worker: the part's envs it steps (indices within the part), and
+/// whether the sending worked.
 struct InFlight {
-    sent: std::result::Result<Vec<usize>, CallError>,
-    next_seeds: Vec<u64>,
+    envs: Vec<usize>,
+    sent: std::result::Result<(), CallError>,
 }
 
 impl WorkerPool {
     /// Reads and drops the replies of group steps still in flight (a pipelined evaluation
     /// that stopped at an error), so the next request starts on a clean protocol.
     fn drain(&mut self) {
+        // Each worker's replies in the order its parts were sent, then the parts not sent.
         for k in 0..self.workers.len() {
-            if self.in_flight[k].is_some() {
-                let _ = self.finish_step(k);
+            while let Some(&g) = self.queued[k].front() {
+                let _ = self.finish_step(g);
+            }
+        }
+        for g in 0..self.parts.len() {
+            if self.in_flight[g].is_some() {
+                let _ = self.finish_step(g);
             }
         }
     }
 
-    /// Sends worker `k` the step of its active envs (`actions`, `active`, `next_seeds` for
-    /// its block's envs); a send failure is kept for [`Self::finish_step`].
-    fn send_step(&mut self, k: usize, actions: &[f32], active: &[bool], next_seeds: &[u64]) {
+    /// Sends part `g`'s worker the step of the part's active envs (`actions`, `active`,
+    /// `next_seeds` for the part's envs); a send failure is kept for [`Self::finish_step`]. A
+    /// lost part (its worker was restarted) is not sent: its step reports the loss.
+    fn send_step(&mut self, g: usize, actions: &[f32], active: &[bool], next_seeds: &[u64]) {
         let a = self.spec.action_dim;
+        let Part { worker, offset, .. } = self.parts[g];
         let envs: Vec<usize> = (0..active.len()).filter(|&j| active[j]).collect();
+        self.last_seeds[g] = next_seeds.to_vec();
+        if self.lost[g].is_some() {
+            self.in_flight[g] = Some(InFlight { envs, sent: Ok(()) });
+            return;
+        }
         let seeds: Vec<u64> = envs
             .iter()
             .map(|&j| maniskill_seed(next_seeds[j]))
@@ -486,22 +573,46 @@ impl WorkerPool {
                 blob.extend_from_slice(&v.to_le_bytes());
             }
         }
-        let header = json!({"cmd": "step", "envs": envs, "next_seeds": seeds});
-        let sent = self.workers[k].send(&header, &blob).map(|_| envs);
-        self.in_flight[k] = Some(InFlight {
-            sent,
-            next_seeds: next_seeds.to_vec(),
-        });
+        let worker_envs: Vec<usize> = envs.iter().map(|&j| offset + j).collect();
+        let header = json!({"cmd": "step", "envs": worker_envs, "next_seeds": seeds});
+        let sent = self.workers[worker].send(&header, &blob);
+        if sent.is_ok() {
+            self.queued[worker].push_back(g);
+        }
+        self.in_flight[g] = Some(InFlight { envs, sent });
     }
 
-    /// Reads worker `k`'s reply to the step in flight: one entry per env of its block (None
+    /// Reads the reply to part `g`'s step in flight: one entry per env of the part (None
     /// where not stepped), with the worker's Python wall and CPU seconds. A worker that died
-    /// or failed is restarted and every env it held reports its episode as failed.
-    fn finish_step(&mut self, k: usize) -> Result<(Vec<Option<Stepped>>, f64, f64)> {
-        let InFlight { sent, next_seeds } = self.in_flight[k].take().expect("a step in flight");
-        let count = self.blocks[k].1;
+    /// or failed is restarted and every env it held reports its episode as failed (the
+    /// other part's envs at that part's next step).
+    fn finish_step(&mut self, g: usize) -> Result<(Vec<Option<Stepped>>, f64, f64)> {
+        let InFlight { envs, sent } = self.in_flight[g].take().expect("a step in flight");
+        let Part {
+            worker: k, count, ..
+        } = self.parts[g];
         let mut out: Vec<Option<Stepped>> = (0..count).map(|_| None).collect();
-        let reply = sent.and_then(|envs| {
+        if let Some((why, next)) = self.lost[g].take() {
+            for (j, next) in next.into_iter().enumerate() {
+                if envs.contains(&j) {
+                    count_survived();
+                    out[j] = Some(Stepped {
+                        result: failed_step(&self.spec),
+                        next: Some(next),
+                        error: Some(why.clone()),
+                    });
+                }
+            }
+            return Ok((out, 0.0, 0.0));
+        }
+        if sent.is_ok() && self.queued[k].front() != Some(&g) {
+            return Err(SimError::External(format!(
+                "internal: env group {g}'s reply read out of order (worker {k} owes {:?})",
+                self.queued[k]
+            )));
+        }
+        let reply = sent.and_then(|()| {
+            self.queued[k].pop_front();
             let r = self.workers[k].recv()?;
             Ok((envs, r))
         });
@@ -530,17 +641,32 @@ impl WorkerPool {
             }
             Err(e) => {
                 // Every env of the worker lost its episode: report each as failed and start
-                // their next episodes on a fresh worker.
+                // their next episodes on a fresh worker (every part with the seeds of its last
+                // step; the other part's envs report at that part's next step).
                 let why = e.message().to_string();
                 self.restart(k, &why)?;
-                let obs = self.reset_or_restart(k, &next_seeds)?;
-                for (j, next) in obs.into_iter().enumerate() {
-                    count_survived();
-                    out[j] = Some(Stepped {
-                        result: failed_step(&self.spec),
-                        next: Some(next),
-                        error: Some(why.clone()),
-                    });
+                let mine: Vec<usize> = (0..self.parts.len())
+                    .filter(|&h| self.parts[h].worker == k)
+                    .collect();
+                let seeds: Vec<u64> = mine
+                    .iter()
+                    .flat_map(|&h| self.last_seeds[h].clone())
+                    .collect();
+                let mut obs = self.reset_or_restart(k, &seeds)?.into_iter();
+                for h in mine {
+                    let next: Vec<Observation> = obs.by_ref().take(self.parts[h].count).collect();
+                    if h != g {
+                        self.lost[h] = Some((why.clone(), next));
+                        continue;
+                    }
+                    for (j, next) in next.into_iter().enumerate() {
+                        count_survived();
+                        out[j] = Some(Stepped {
+                            result: failed_step(&self.spec),
+                            next: Some(next),
+                            error: Some(why.clone()),
+                        });
+                    }
                 }
             }
         }

@@ -108,6 +108,74 @@ fn maniskill_killed_worker_fails_its_episodes_and_the_run_continues() {
 }
 
 #[test]
+fn maniskill_killed_worker_fails_both_halves_of_its_block() {
+    if !venv_or_skip("maniskill_killed_worker_fails_both_halves_of_its_block") {
+        return;
+    }
+    use crate::batch_env::BatchEnv;
+    // One worker, 4 envs: stepped as two halves (envs 0-1, 2-3), the groups of a pipelined
+    // evaluation. The worker dies while the first half is with the policy and the second is
+    // being simulated: the second half fails at once, the first at its next step, each env
+    // with the seed it was given for its next episode, and the restarted worker goes on.
+    let mut pool = make_worker_pool("maniskill:StackCube-v1", &opts(1, 8), 4)
+        .unwrap()
+        .expect("a ManiSkill task gets a pool");
+    assert_eq!(pool.groups(), vec![0..2, 2..4]);
+    let a = vec![0.0; 2 * pool.spec().action_dim];
+    pool.reset_all(&[10, 11, 12, 13]);
+    let on = [true, true];
+    pool.start_group(0, &a, &on, &[20, 21]).unwrap();
+    pool.start_group(1, &a, &on, &[22, 23]).unwrap();
+    let first = pool.finish_group(0).unwrap();
+    assert!(first.iter().all(|s| s.as_ref().unwrap().error.is_none()));
+    let pid = pool.worker_pids()[0];
+    let killed = std::process::Command::new("kill")
+        .args(["-9", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let check = |stepped: Vec<Option<crate::batch_env::Stepped>>| {
+        for s in stepped {
+            let s = s.expect("every env of the half stepped");
+            let msg = s.error.as_deref().expect("the failure says why");
+            assert!(msg.contains("killed by signal 9"), "{msg}");
+            assert!(s.result.terminated && !s.result.success && s.next.is_some());
+        }
+    };
+    check(pool.finish_group(1).unwrap());
+    pool.start_group(0, &a, &on, &[20, 21]).unwrap();
+    check(pool.finish_group(0).unwrap());
+    assert_ne!(pool.worker_pids()[0], pid, "restarted");
+    // Both halves step normally on the new worker, pipelined and whole.
+    pool.start_group(0, &a, &on, &[30, 31]).unwrap();
+    pool.start_group(1, &a, &on, &[32, 33]).unwrap();
+    for g in [0, 1] {
+        let stepped = pool.finish_group(g).unwrap();
+        assert!(stepped.iter().all(|s| s.as_ref().unwrap().error.is_none()));
+    }
+    // Whole-batch stepping: a worker killed between steps fails all four episodes in one step.
+    let pid = pool.worker_pids()[0];
+    let mut v = VecEnv::from_batch(Box::new(pool), 40);
+    let a = vec![0.0; 4 * v.spec().action_dim];
+    assert!(v.step(&a).unwrap().finished.is_empty());
+    std::process::Command::new("kill")
+        .args(["-9", &pid.to_string()])
+        .status()
+        .unwrap();
+    let r = v.step(&a).unwrap();
+    let mut failed: Vec<(usize, u64)> = r.finished.iter().map(|e| (e.env, e.seed)).collect();
+    failed.sort();
+    assert_eq!(
+        failed,
+        vec![(0, 40), (1, 41), (2, 42), (3, 43)],
+        "{:?}",
+        r.finished
+    );
+    assert!(r.finished.iter().all(|e| e.error.is_some() && !e.success));
+    assert!(v.step(&a).unwrap().finished.is_empty(), "the run goes on");
+}
+
+#[test]
 fn maniskill_hung_worker_is_killed_at_its_deadline_and_the_run_continues() {
     if !venv_or_skip("maniskill_hung_worker_is_killed_at_its_deadline_and_the_run_continues") {
         return;
@@ -333,9 +401,9 @@ fn maniskill_pipelined_eval_is_the_same_as_whole_batch_stepping() {
     }
     // A (random-weight) sta policy through `PolicyRunner`, 5 slots, 11 episodes of at most 6
     // steps, two evaluations on the same envs, both schedules: in-process (whole batch, one
-    // policy call per step), 1 worker (one group: whole batch) and 2 workers (pipelined: the
-    // policy steps each worker's block as its reply arrives) report the same episodes, bit
-    // for bit (returns compared exactly: every action enters them).
+    // policy call per step), 1 worker and 2 workers (pipelined: the policy steps each half of
+    // a worker's block as its reply arrives, while the worker simulates the other half) report
+    // the same episodes, bit for bit (returns compared exactly: every action enters them).
     use crate::masking::MaskSchedule;
     use crate::policy_runner::PolicyRunner;
     use crate::vec_env::{BatchObs, BatchPolicy, Schedule};
@@ -412,7 +480,8 @@ fn maniskill_pipelined_eval_is_the_same_as_whole_batch_stepping() {
         assert!(ep0.iter().all(|e| e.5.is_none()), "{ep0:?}");
         assert_eq!(calls0.1, 0, "in-process: whole-batch steps only");
         let (ep1, calls1) = run(1, schedule);
-        assert_eq!(calls1.1, 0, "one worker: whole-batch steps only");
+        assert_eq!(calls1.0, 0, "one worker: its two halves pipelined");
+        assert!(calls1.1 > 0);
         assert_eq!(ep1, ep0, "{schedule:?}: 1 worker differs from in-process");
         let (ep2, calls2) = run(2, schedule);
         assert_eq!(calls2.0, 0, "two workers: pipelined steps only");
